@@ -10,3 +10,4 @@ pub mod ipc;
 pub mod timing;
 pub mod rt;
 pub mod signals;
+pub mod netns;
