@@ -277,7 +277,7 @@ pub fn numbers(v: &Value) -> HashMap<String, f64> {
 
 /// Slack added to every detection bound derived from the configuration (scheduling on a
 /// loaded 2-core machine, the dead-node scan, process start-up): a generous bound, not a
-/// tight timing assertion. Documented in docs/faults.md.
+/// tight timing assertion. Documented in the README, *Faults*.
 pub const DETECT_SLACK_MS: f64 = 500.0;
 
 /// `v` at a JSON pointer as u64 / f64, panicking with the document when absent.

@@ -1,5 +1,5 @@
 //! Fault scenarios against the real binaries (`rehearse --fault ...`, kill -9 included): the
-//! survivor's summary must match what was injected. See docs/faults.md for the matrix.
+//! survivor's summary must match what was injected. See the README, *Faults*, for the matrix.
 //!
 //! Settings: the default configuration (T = 0.1 s, safety.watchdog_periods W = 3, brake),
 //! `--solver ipm` (a few ms per solve). Realtime scenarios run at time scale 10 (10 ms

@@ -2,10 +2,15 @@
 //! prefix, forwards Ctrl-C / SIGTERM to both, waits, then merges their outputs into one
 //! summary, a timing report, histograms and figures, and prints a one-screen report.
 //!
-//! With `--fault SCENARIO` it rehearses a failure (docs/faults.md): it injects the fault
+//! With `--fault SCENARIO` it rehearses a failure (README, *Faults*): it injects the fault
 //! into the right process (or, for the crash scenarios, SIGKILLs the victim when its CSV
 //! reaches `--fault-step` and restarts it `--fault-ms` later, writing to `DIR/<role>.2`), and
 //! the merged summary gets a `faults` object.
+//!
+//! With `--two-host netns|loopback|auto` the two halves run as two hosts joined by the Zenoh
+//! bridge (module `two_host`): plant + plant-side bridge, controller-side bridge + controller,
+//! on two prefixes; the bridges' own latencies join the report, and `--fault link-cut` /
+//! `bridge-crash` break what lies between the hosts.
 //!
 //! Exit codes: 0 both processes completed (after a crash scenario: the survivor and the
 //! restarted process; the killed one's SIGKILL is expected); 1 a process failed (or its
@@ -18,6 +23,8 @@ mod merge;
 mod scenario;
 #[path = "rehearse/supervise.rs"]
 mod supervise;
+#[path = "rehearse/two_host.rs"]
+mod two_host;
 
 use std::fs;
 use std::io::Write;
@@ -33,7 +40,9 @@ use merge::{get, read_json};
 use scenario::{Derived, Scenario, Target, Victim};
 use shared::config::{Config, Formulation, ReferenceKind, VertexSet};
 use shared::ipc::IpcConfig;
-use supervise::{spawn, supervise, Crash, Proc};
+use shared::netns::Host;
+use supervise::{launch, supervise, Crash, Disrupt, Launch, Proc};
+use two_host::{Hosts, TwoHost, CONTROLLER_SIDE, PLANT_SIDE};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Mode {
@@ -150,7 +159,7 @@ struct Cli {
     /// Do not draw the PNG figures.
     #[arg(long)]
     no_plots: bool,
-    /// Rehearse a failure (see docs/faults.md).
+    /// Rehearse a failure (see the README, *Faults*).
     #[arg(long, value_enum)]
     fault: Option<Scenario>,
     /// Step at which the fault fires (crash scenarios: the victim's CSV row count).
@@ -171,6 +180,14 @@ struct Cli {
     /// + 0.5 s).
     #[arg(long, allow_hyphen_values = true)]
     state_timeout_s: Option<f64>,
+    /// Run the halves as two hosts joined by the Zenoh bridge: netns (two network namespaces
+    /// and a veth; root), loopback (two endpoints on 127.0.0.1), auto (netns if possible).
+    /// Needs the `bridge` binary (`cargo run` builds it with --features zenoh).
+    #[arg(long, value_enum)]
+    two_host: Option<TwoHost>,
+    /// Two hosts: the bridges' Zenoh lease, ms (a silent link is declared lost after it).
+    #[arg(long, default_value_t = 1000)]
+    bridge_lease_ms: u64,
 }
 
 impl Cli {
@@ -241,25 +258,35 @@ fn resolve(cli: &Cli) -> Result<Config, Fail> {
         if cli.fault_step >= steps {
             return Err(bad(format!("--fault-step: {} must be < the run's {steps} steps", cli.fault_step)));
         }
-        if let Target::Kill(_) = f.target() {
+        if f.by_launcher() {
             if cli.fault_step == 0 {
-                return Err(bad("--fault-step: must be >= 1 for a crash scenario (the victim's CSV row count)"));
+                return Err(bad(format!("--fault-step: must be >= 1 for {} (a CSV row count)", f.name())));
             }
             if cli.fault_every != 0 {
-                return Err(bad("--fault-every: a crash scenario crashes once (give 0)"));
+                return Err(bad(format!("--fault-every: {} happens once (give 0)", f.name())));
             }
+        }
+        if f.needs_two_host() && cli.two_host.is_none() {
+            return Err(bad(format!("--fault {}: needs --two-host (there is no bridge or link on one host)", f.name())));
+        }
+        if f == Scenario::LinkCut && cli.two_host == Some(TwoHost::Loopback) {
+            return Err(bad("--fault link-cut: needs --two-host netns or auto (a veth to cut); loopback has none"));
         }
         if matches!(f, Scenario::ControllerStall | Scenario::PlantStall | Scenario::DelayTorque) && cli.fault_ms == Some(0.0) {
             return Err(bad("--fault-ms: must be > 0 for a stall or delay"));
         }
+    }
+    if !(100..=600_000).contains(&cli.bridge_lease_ms) {
+        return Err(bad(format!("--bridge-lease-ms: {} must be in 100..=600000", cli.bridge_lease_ms)));
     }
     Ok(config)
 }
 
 /// Where the sibling binaries are: next to this executable. When started through cargo
 /// (`cargo run --bin rehearse`), they are rebuilt first with the same profile, so they are
-/// never stale.
-fn locate_binaries() -> Result<(PathBuf, PathBuf), Fail> {
+/// never stale. With `bridge`, also the Zenoh bridge (its own build: it needs the `zenoh`
+/// feature, which the default build leaves out).
+fn locate_binaries(bridge: bool) -> Result<(PathBuf, PathBuf, Option<PathBuf>), Fail> {
     let exe = std::env::current_exe().map_err(|e| Fail(1, format!("cannot locate this executable: {e}")))?;
     let dir = exe.parent().ok_or_else(|| Fail(1, "executable has no parent directory".into()))?.to_path_buf();
     if let (Some(cargo), Some(manifest)) = (std::env::var_os("CARGO"), std::env::var_os("CARGO_MANIFEST_DIR")) {
@@ -275,13 +302,22 @@ fn locate_binaries() -> Result<(PathBuf, PathBuf), Fail> {
                 cmd.args(["--profile", other]);
             }
         }
+        let mut bridge_cmd = Command::new(cmd.get_program());
+        bridge_cmd.current_dir(cmd.get_current_dir().unwrap_or(Path::new("."))).args(cmd.get_args());
         cmd.args(["-p", "controller", "-p", "plant", "--bin", "controller", "--bin", "plant"]);
-        eprintln!("rehearse: building controller and plant ({profile})");
-        // cargo's output only matters when the build fails (warnings would crowd the report)
-        let out = cmd.output().map_err(|e| Fail(1, format!("running cargo build: {e}")))?;
-        if !out.status.success() {
-            eprint!("{}", String::from_utf8_lossy(&out.stderr));
-            return Err(Fail(1, format!("cargo build of controller and plant failed ({})", out.status)));
+        bridge_cmd.args(["-p", "bridge", "--features", "zenoh", "--bin", "bridge"]);
+        let mut builds = vec![("controller and plant", cmd)];
+        if bridge {
+            builds.push(("the Zenoh bridge", bridge_cmd));
+        }
+        for (what, mut cmd) in builds {
+            eprintln!("rehearse: building {what} ({profile})");
+            // cargo's output only matters when the build fails (warnings would crowd the report)
+            let out = cmd.output().map_err(|e| Fail(1, format!("running cargo build: {e}")))?;
+            if !out.status.success() {
+                eprint!("{}", String::from_utf8_lossy(&out.stderr));
+                return Err(Fail(1, format!("cargo build of {what} failed ({})", out.status)));
+            }
         }
     }
     let find = |name: &str| -> Result<PathBuf, Fail> {
@@ -298,7 +334,20 @@ fn locate_binaries() -> Result<(PathBuf, PathBuf), Fail> {
             ))
         }
     };
-    Ok((find("controller")?, find("plant")?))
+    let bridge = match bridge {
+        false => None,
+        true => {
+            let p = dir.join("bridge");
+            if !p.is_file() {
+                return Err(Fail(
+                    1,
+                    format!("--two-host: the bridge binary is missing at {} (build it with `cargo build --release -p bridge --features zenoh`)", p.display()),
+                ));
+            }
+            Some(p)
+        }
+    };
+    Ok((find("controller")?, find("plant")?, bridge))
 }
 
 fn default_prefix() -> String {
@@ -496,9 +545,24 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     shared::rt::RtArgs { cpu: cli.controller_cpu, fifo_priority: cli.fifo_priority, mlockall: false, strict_rt: false }
         .validate()
         .map_err(|e| bad(format!("controller {e}")))?;
-    let (controller_bin, plant_bin) = locate_binaries()?;
+    let (controller_bin, plant_bin, bridge_bin) = locate_binaries(cli.two_host.is_some())?;
     let prefix = cli.prefix.clone().unwrap_or_else(default_prefix);
-    let ipc = IpcConfig::new(&prefix).map_err(|e| bad(e.to_string()))?;
+    // two hosts: each half on its own prefix, so nothing crosses by shared memory
+    let (plant_prefix, ctl_prefix) = match cli.two_host {
+        Some(_) => (format!("{prefix}a"), format!("{prefix}b")),
+        None => (prefix.clone(), prefix.clone()),
+    };
+    let mut ipcs = vec![IpcConfig::new(&plant_prefix).map_err(|e| bad(format!("--prefix: {e}")))?];
+    if ctl_prefix != plant_prefix {
+        ipcs.push(IpcConfig::new(&ctl_prefix).map_err(|e| bad(format!("--prefix: {e}")))?);
+    }
+    let hosts = cli.two_host.map(Hosts::new).transpose()?;
+    if cli.fault == Some(Scenario::LinkCut) && hosts.as_ref().is_some_and(|h| h.veth.is_none()) {
+        let why = hosts.as_ref().and_then(|h| h.fallback.clone()).unwrap_or_default();
+        return Err(bad(format!("--fault link-cut: needs network namespaces (a veth to cut), and here {why}")));
+    }
+    let wrapper = |host: Host| hosts.as_ref().map_or_else(Vec::new, |h| h.wrapper(host));
+    let (wrap_a, wrap_b) = (wrapper(Host::A), wrapper(Host::B));
     let realtime = cli.realtime();
     let derived = Derived::new(&config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
     let fault_ms = cli.fault_ms.unwrap_or_else(|| cli.fault.map_or(0.0, |f| f.default_ms(derived.wall_period_ms)));
@@ -516,6 +580,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let out = &cli.out;
     let (plant_dir, ctl_dir) = (out.join("plant"), out.join("controller"));
     let (plant_dir2, ctl_dir2) = (out.join("plant.2"), out.join("controller.2"));
+    let (bridge_a_dir, bridge_b_dir, bridge_a_dir2) = (out.join(PLANT_SIDE), out.join(CONTROLLER_SIDE), out.join(format!("{PLANT_SIDE}.2")));
     for d in [&plant_dir, &ctl_dir] {
         fs::create_dir_all(d).map_err(|e| Fail(1, format!("--out {}: {e}", d.display())))?;
     }
@@ -528,14 +593,14 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
             let _ = fs::remove_file(d.join(f));
         }
     }
-    for d in [&plant_dir2, &ctl_dir2] {
+    for d in [&plant_dir2, &ctl_dir2, &bridge_a_dir, &bridge_b_dir, &bridge_a_dir2] {
         let _ = fs::remove_dir_all(d);
     }
     // Both processes read the one resolved configuration (file + overrides), kept with the run.
     let config_path = out.join("config.toml");
     write_atomic(&config_path, &config.to_toml()).map_err(|e| Fail(1, e))?;
     let s = |v: f64| format!("{v}");
-    let mut common: Vec<String> = vec!["--prefix".into(), prefix.clone(), "--config".into(), config_path.display().to_string()];
+    let mut common: Vec<String> = vec!["--config".into(), config_path.display().to_string()];
     common.extend(["--wait".into(), match cli.wait { Wait::Block => "block", Wait::Spin => "spin" }.into()]);
     common.extend(["--spin-us".into(), cli.spin_us.to_string()]);
     if cli.mlockall {
@@ -546,6 +611,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
     let (plant_faults, ctl_faults) = fault_flags(cli, fault_ms);
     let mut plant_args = common.clone();
+    plant_args.extend(["--prefix".into(), plant_prefix.clone()]);
     plant_args.extend([
         "--mode".into(),
         if realtime { "realtime" } else { "lockstep" }.into(),
@@ -569,7 +635,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     if let Some(p) = cli.fifo_priority {
         plant_args.extend(["--fifo-priority".into(), p.saturating_add(1).min(99).to_string()]);
     }
-    let mut ctl_args: Vec<String> = vec!["run".into()];
+    let mut ctl_args: Vec<String> = vec!["run".into(), "--prefix".into(), ctl_prefix.clone()];
     ctl_args.extend(common);
     ctl_args.extend([
         "--gain-update".into(),
@@ -615,9 +681,12 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         steps,
         config.simulation.period_s,
     );
+    if let Some(h) = &hosts {
+        println!("rehearse: two hosts: {}; prefixes {plant_prefix} (A: plant) and {ctl_prefix} (B: controller)", h.describe());
+    }
     if let Some(f) = cli.fault {
         println!(
-            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, docs/faults.md)",
+            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, README *Faults*)",
             f.name(),
             cli.fault_step,
             if cli.fault_every > 0 { format!(" every {}", cli.fault_every) } else { String::new() },
@@ -629,18 +698,23 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let _ = std::io::stdout().flush();
 
     let started = Instant::now();
-    let spawn_plant = || spawn("plant", 1, &plant_bin, &with_out(&plant_args, &plant_dir), &plant_dir);
-    let spawn_ctl = || spawn("controller", 1, &controller_bin, &with_out(&ctl_args, &ctl_dir), &ctl_dir);
-    let delay = Duration::from_millis(cli.start_delay_ms);
-    type Spawn<'a> = &'a dyn Fn() -> Result<Proc, Fail>;
-    let (first, second): (Spawn, Spawn) = match cli.start {
-        StartOrder::PlantFirst => (&spawn_plant, &spawn_ctl),
-        StartOrder::ControllerFirst => (&spawn_ctl, &spawn_plant),
+    let start = |role: &'static str, instance: u32, wrapper: &[String], program: &Path, args: &[String], out: &Path| {
+        launch(&Launch { role, instance, wrapper, program, args, out, service: false })
     };
-    let mut procs = vec![first()?];
-    std::thread::sleep(delay);
-    if !shared::signals::stop_requested() {
-        match second() {
+    let spawn_plant = || start("plant", 1, &wrap_a, &plant_bin, &with_out(&plant_args, &plant_dir), &plant_dir);
+    let spawn_ctl = || start("controller", 1, &wrap_b, &controller_bin, &with_out(&ctl_args, &ctl_dir), &ctl_dir);
+    // the bridges first (in either order they find each other; first is just quicker)
+    let loop_name = format!("rh{}", std::process::id());
+    let spawn_bridge = |role: &'static str, instance: u32, out: &Path| -> Result<Proc, Fail> {
+        let (Some(h), Some(bin)) = (&hosts, &bridge_bin) else { unreachable!("bridges only with --two-host") };
+        let (wrapper, pfx) = if role == PLANT_SIDE { (&wrap_a, &plant_prefix) } else { (&wrap_b, &ctl_prefix) };
+        let args = two_host::bridge_args(role, pfx, &loop_name, &h.endpoint, cli.bridge_lease_ms, out);
+        launch(&Launch { role, instance, wrapper, program: bin, args: &args, out, service: true })
+    };
+    let mut procs: Vec<Proc> = Vec::new();
+    if hosts.is_some() {
+        procs.push(spawn_bridge(PLANT_SIDE, 1, &bridge_a_dir)?);
+        match spawn_bridge(CONTROLLER_SIDE, 1, &bridge_b_dir) {
             Ok(p) => procs.push(p),
             Err(e) => {
                 supervise::signal(&procs[0], libc::SIGTERM);
@@ -649,26 +723,72 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
             }
         }
     }
+    let delay = Duration::from_millis(cli.start_delay_ms);
+    type Spawn<'a> = &'a dyn Fn() -> Result<Proc, Fail>;
+    let (first, second): (Spawn, Spawn) = match cli.start {
+        StartOrder::PlantFirst => (&spawn_plant, &spawn_ctl),
+        StartOrder::ControllerFirst => (&spawn_ctl, &spawn_plant),
+    };
+    let stop_all = |procs: &mut Vec<Proc>| {
+        for p in procs.iter() {
+            supervise::signal(p, libc::SIGTERM);
+        }
+        for p in procs.iter_mut() {
+            let _ = p.child.wait();
+        }
+    };
+    match first() {
+        Ok(p) => procs.push(p),
+        Err(e) => {
+            stop_all(&mut procs);
+            return Err(e);
+        }
+    }
+    std::thread::sleep(delay);
+    if !shared::signals::stop_requested() {
+        match second() {
+            Ok(p) => procs.push(p),
+            Err(e) => {
+                stop_all(&mut procs);
+                return Err(e);
+            }
+        }
+    }
     // crash scenarios: the restarted process writes to DIR/<role>.2; a restarted plant
     // resumes from the killed one's last logged period
     let mut plant_args2 = with_out(&plant_args, &plant_dir2);
     plant_args2.extend(["--resume-from".into(), plant_dir.join("plant.csv").display().to_string()]);
-    let respawn_plant = || spawn("plant", 2, &plant_bin, &plant_args2, &plant_dir2);
-    let respawn_ctl = || spawn("controller", 2, &controller_bin, &with_out(&ctl_args, &ctl_dir2), &ctl_dir2);
+    let respawn_plant = || start("plant", 2, &wrap_a, &plant_bin, &plant_args2, &plant_dir2);
+    let respawn_ctl = || start("controller", 2, &wrap_b, &controller_bin, &with_out(&ctl_args, &ctl_dir2), &ctl_dir2);
+    let respawn_bridge = || spawn_bridge(PLANT_SIDE, 2, &bridge_a_dir2);
+    let set_link = |up: bool| match hosts.as_ref().and_then(|h| h.veth.as_ref()) {
+        Some(v) => v.set_link(up),
+        None => Err("no veth to cut".into()),
+    };
+    let restart_after = Duration::from_secs_f64(fault_ms / 1e3);
     let crash = match cli.fault.map(|f| f.target()) {
         Some(Target::Kill(v)) => Some(Crash {
-            victim: v.name(),
+            disrupt: Disrupt::Kill {
+                victim: v.name(),
+                respawn: match v {
+                    Victim::Plant => &respawn_plant,
+                    Victim::Controller => &respawn_ctl,
+                    Victim::Bridge => &respawn_bridge,
+                },
+            },
+            // a bridge has no CSV: it is killed at a plant step
+            watch: match v {
+                Victim::Controller => "controller",
+                Victim::Plant | Victim::Bridge => "plant",
+            },
             csv: match v {
-                Victim::Plant => plant_dir.join("plant.csv"),
+                Victim::Plant | Victim::Bridge => plant_dir.join("plant.csv"),
                 Victim::Controller => ctl_dir.join("trajectory.csv"),
             },
             at_rows: cli.fault_step,
-            restart_after: Duration::from_secs_f64(fault_ms / 1e3),
-            respawn: match v {
-                Victim::Plant => &respawn_plant,
-                Victim::Controller => &respawn_ctl,
-            },
+            restart_after,
         }),
+        Some(Target::Link) => Some(Crash { disrupt: Disrupt::Toggle { what: "link", set: &set_link }, watch: "plant", csv: plant_dir.join("plant.csv"), at_rows: cli.fault_step, restart_after }),
         _ => None,
     };
     // generous: after the plant's final sample the controller only writes its outputs
@@ -733,6 +853,11 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     summary.insert("solve_budget_ms".into(), get(&ctl_sum, "solve_budget_ms"));
     summary.insert("hold".into(), json!(cli.hold));
     summary.insert("prefix".into(), json!(prefix));
+    let bridge_runs = |role: &str| procs.iter().filter(|p| p.role == role).map(|p| two_host::BridgeRun { dir: &p.out, killed: p.killed_by_us }).collect::<Vec<_>>();
+    let bridge_merge = hosts.as_ref().map(|h| two_host::merge(h, cli.bridge_lease_ms, &bridge_runs(PLANT_SIDE), &bridge_runs(CONTROLLER_SIDE), &mut problems));
+    if let Some((two, _)) = &bridge_merge {
+        summary.insert("two_host".into(), two.clone());
+    }
     let over = |sums: &[Value], k: &str| sums.iter().map(|v| get(v, k)).collect::<Vec<Value>>();
     // counters add up over the processes of a role; extremes take the largest
     for k in ["deadline_misses", "solved_over_budget", "answered", "duplicate_samples", "clamped_steps"] {
@@ -770,7 +895,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         into: cli.fault.map(|f| match f.target() {
             Target::Plant(_) => "plant",
             Target::Controller(_) => "controller",
-            Target::Kill(_) => "launcher",
+            Target::Kill(_) | Target::Link => "launcher",
         }),
         step: cli.fault_step,
         every: cli.fault_every,
@@ -789,6 +914,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         json!({
             "plant": plants.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
             "controller": ctls.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
+            "bridges": procs.iter().filter(|p| p.service).map(|p| json!({"role": p.role, "instance": p.instance, "exit": exit_code_of(p.status)})).collect::<Vec<_>>(),
         }),
     );
     summary.insert("ends".into(), json!({"plant": get(&plant_sum, "end"), "controller": get(&ctl_sum, "end")}));
@@ -818,6 +944,9 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     if realtime {
         timing.insert("wall_period_us".into(), get(&plant_sum, "wall_period_us"));
         timing.insert("deadline_margin_us".into(), get(&plant_sum, "deadline_margin_us"));
+    }
+    if let Some((_, bridge_timing)) = &bridge_merge {
+        timing.insert("bridge".into(), bridge_timing.clone());
     }
     summary.insert("timing".into(), Value::Object(timing.clone()));
     let write = |name: &str, v: &Map<String, Value>| -> Result<(), Fail> {
@@ -888,33 +1017,73 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     if let Some(r) = &crash_report {
         let restarted = faults.pointer("/kill/restarted_after_ms").and_then(Value::as_f64);
         let detect = faults.pointer("/kill/kill_to_safe_state_ms").and_then(Value::as_f64);
+        let link = r.victim == "link";
         println!(
-            "               {} killed at step {}{}{}",
+            "               {} {} at step {}{}{}",
             r.victim,
+            if link { "cut" } else { "killed" },
             r.rows_at_kill,
-            restarted.map_or(", not restarted".into(), |ms| format!(", restarted after {ms:.0} ms")),
-            detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the kill")),
+            restarted.map_or(if link { ", not restored".into() } else { ", not restarted".into() }, |ms| format!(", {} after {ms:.0} ms", if link { "restored" } else { "restarted" })),
+            detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the {}", if link { "cut" } else { "kill" })),
         );
         if let Some(n) = &r.note {
             println!("               {n}");
         }
     }
+    if let (Some(h), Some(two)) = (&hosts, summary.get("two_host")) {
+        let side = |k: &str| two.get(k).cloned().unwrap_or(Value::Null);
+        let (a, b) = (side("plant_side"), side("controller_side"));
+        let ud = |v: &Value| format!("{}/{}", get(v, "remote_bridge_ups"), get(v, "remote_bridge_downs"));
+        println!(
+            "  two hosts    {} via {}, lease {} ms; link ups/downs seen by A {} B {}; {}; frames A->B {} B->A {} (gaps {} / {})",
+            h.layout,
+            h.endpoint,
+            cli.bridge_lease_ms,
+            ud(&a),
+            ud(&b),
+            {
+                let ms = |v: &Value| {
+                    get(v, "loss_detect_ms").as_array().map_or_else(Vec::new, |l| l.iter().filter_map(Value::as_f64).map(|ms| format!("{ms:.0}")).collect::<Vec<_>>())
+                };
+                let (la, lb) = (ms(&a), ms(&b));
+                if la.is_empty() && lb.is_empty() {
+                    "no loss of link".to_string()
+                } else {
+                    format!("loss reported after the last frame: A [{}] ms, B [{}] ms", la.join(", "), lb.join(", "))
+                }
+            },
+            get(&a, "frames_sent"),
+            get(&b, "frames_sent"),
+            get(&b, "frame_gaps"),
+            get(&a, "frame_gaps"),
+        );
+    }
     println!("  timing (us)  {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "", "n", "min", "mean", "p50", "p90", "p99", "p99.9", "max");
+    let row = |name: &str, v: &Value| {
+        let f = |k: &str| num(v.get(k).unwrap_or(&Value::Null));
+        println!(
+            "               {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            name,
+            v.get("n").map_or("-".into(), |n| n.to_string()),
+            f("min"),
+            f("mean"),
+            f("p50"),
+            f("p90"),
+            f("p99"),
+            f("p999"),
+            f("max")
+        );
+    };
     for (name, _) in TIMING {
         if let Some(v) = timing.get(name) {
-            let f = |k: &str| num(v.get(k).unwrap_or(&Value::Null));
-            println!(
-                "               {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
-                name,
-                v.get("n").map_or("-".into(), |n| n.to_string()),
-                f("min"),
-                f("mean"),
-                f("p50"),
-                f("p90"),
-                f("p99"),
-                f("p999"),
-                f("max")
-            );
+            row(name, v);
+        }
+    }
+    if let Some(b) = timing.get("bridge") {
+        for (side, key, label) in two_host::BRIDGE_TIMING {
+            if let Some(v) = b.get(side).and_then(|s| s.get(key)).filter(|v| v.is_object()) {
+                row(label, v);
+            }
         }
     }
     println!("  outputs      {}/summary.json, timing.json, trajectory.csv, *.hist.txt, *.png; plant/ and controller/ hold each process's own", out.display());
@@ -932,9 +1101,10 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
 
     // leftovers of a one-off prefix (all processes have ended)
-    match ipc.remove_leftovers() {
-        Ok(_) => {}
-        Err(e) => eprintln!("rehearse: cleaning iceoryx2 leftovers of {prefix}: {e}"),
+    for ipc in &ipcs {
+        if let Err(e) = ipc.remove_leftovers() {
+            eprintln!("rehearse: cleaning iceoryx2 leftovers of {}: {e}", ipc.prefix);
+        }
     }
 
     if let Some(sig) = signalled {

@@ -230,7 +230,7 @@ pub struct Injection<'a> {
     pub every: u64,
     pub ms: f64,
     pub crash: Option<&'a CrashReport>,
-    /// Bounds documented in docs/faults.md (without slack), ms.
+    /// Bounds documented in the README, *Faults* (without slack), ms.
     pub plant_detect_bound_ms: f64,
     pub controller_detect_bound_ms: f64,
 }
@@ -266,7 +266,7 @@ pub fn faults(inj: &Injection<'_>, plants: &[Value], controllers: &[Value]) -> V
                 .filter(|t| *t >= c.kill_mono_ns)
                 .min();
             match (c.kill_mono_ns, t) {
-                (k, Some(t)) if k > 0 && c.victim == "controller" => json!((t - k) as f64 / 1e6),
+                (k, Some(t)) if k > 0 && c.victim != "plant" => json!((t - k) as f64 / 1e6),
                 _ => Value::Null,
             }
         };

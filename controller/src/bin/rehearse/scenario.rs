@@ -4,7 +4,7 @@
 use clap::ValueEnum;
 use shared::config::Config;
 
-/// A fault scenario (see docs/faults.md for what each does and how it is detected).
+/// A fault scenario (see the README, *Faults*, for what each does and how it is detected).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Scenario {
     /// SIGKILL of the controller when it reached step K; restarted after --fault-ms.
@@ -26,6 +26,12 @@ pub enum Scenario {
     DropTorque,
     /// The controller sends its torque for step K --fault-ms late (`controller --fault delay`).
     DelayTorque,
+    /// Two hosts (--two-host): SIGKILL of the plant-side bridge when the plant reached step K;
+    /// restarted after --fault-ms.
+    BridgeCrash,
+    /// Two hosts in namespaces (--two-host netns): host A's end of the veth down when the
+    /// plant reached step K, up again --fault-ms later.
+    LinkCut,
 }
 
 /// Who gets the fault.
@@ -36,12 +42,16 @@ pub enum Target {
     Controller(&'static str),
     /// A SIGKILL by the launcher.
     Kill(Victim),
+    /// The launcher cuts the veth between the two hosts.
+    Link,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Victim {
     Plant,
     Controller,
+    /// The plant-side bridge of a two-host run.
+    Bridge,
 }
 
 impl Victim {
@@ -49,6 +59,7 @@ impl Victim {
         match self {
             Victim::Plant => "plant",
             Victim::Controller => "controller",
+            Victim::Bridge => "bridge-plant-side",
         }
     }
 }
@@ -65,6 +76,8 @@ impl Scenario {
             Scenario::NanTorque => "nan-torque",
             Scenario::DropTorque => "drop-torque",
             Scenario::DelayTorque => "delay-torque",
+            Scenario::BridgeCrash => "bridge-crash",
+            Scenario::LinkCut => "link-cut",
         }
     }
 
@@ -79,7 +92,20 @@ impl Scenario {
             Scenario::NanTorque => Target::Controller("nan"),
             Scenario::DropTorque => Target::Controller("drop"),
             Scenario::DelayTorque => Target::Controller("delay"),
+            Scenario::BridgeCrash => Target::Kill(Victim::Bridge),
+            Scenario::LinkCut => Target::Link,
         }
+    }
+
+    /// Carried out by the launcher at a plant or controller step (not by the process itself):
+    /// it fires once, at a step >= 1.
+    pub fn by_launcher(&self) -> bool {
+        matches!(self.target(), Target::Kill(_) | Target::Link)
+    }
+
+    /// Needs `--two-host` (something between the hosts to break).
+    pub fn needs_two_host(&self) -> bool {
+        matches!(self, Scenario::BridgeCrash | Scenario::LinkCut)
     }
 
     /// The mode a scenario runs in unless `--mode` says otherwise: realtime where the fault
@@ -89,16 +115,24 @@ impl Scenario {
     pub fn default_realtime(&self) -> bool {
         matches!(
             self,
-            Scenario::ControllerCrash | Scenario::PlantCrash | Scenario::ControllerStall | Scenario::PlantStall | Scenario::DelayTorque
+            Scenario::ControllerCrash
+                | Scenario::PlantCrash
+                | Scenario::ControllerStall
+                | Scenario::PlantStall
+                | Scenario::DelayTorque
+                | Scenario::BridgeCrash
+                | Scenario::LinkCut
         )
     }
 
     /// Default `--fault-ms`: crashes restart after 500 ms; stalls last 500 ms; a delay is 1.5
-    /// wall-clock periods (the answer misses its period, the next one is on time).
+    /// wall-clock periods (the answer misses its period, the next one is on time); a link cut
+    /// lasts 2.5 s (longer than the bridges' 1 s lease, so both sides declare the link lost).
     pub fn default_ms(&self, wall_period_ms: f64) -> f64 {
         match self {
             Scenario::DelayTorque => 1.5 * wall_period_ms,
-            Scenario::ControllerCrash | Scenario::PlantCrash | Scenario::ControllerStall | Scenario::PlantStall => 500.0,
+            Scenario::ControllerCrash | Scenario::PlantCrash | Scenario::ControllerStall | Scenario::PlantStall | Scenario::BridgeCrash => 500.0,
+            Scenario::LinkCut => 2500.0,
             _ => 0.0,
         }
     }

@@ -1,6 +1,8 @@
 //! The launcher's children: start them with their output copied to a log file and to our
-//! stderr, forward stop requests, stop the other one when one fails, and carry out a crash
-//! scenario (SIGKILL of the victim when its CSV reaches step K, restart after a pause).
+//! stderr, forward stop requests, stop the others when one fails, stop the services (the
+//! bridges of a two-host run) once plant and controller have ended, and carry out a
+//! disruption (SIGKILL of a victim, or a link cut, when a CSV reaches step K; restart or
+//! restore after a pause).
 
 use std::fs;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -16,7 +18,7 @@ use crate::Fail;
 
 /// A started child process.
 pub struct Proc {
-    /// `plant` or `controller`.
+    /// `plant`, `controller`, or a bridge (`bridge-plant-side`, `bridge-controller-side`).
     pub role: &'static str,
     /// 1 for the first process of the role, 2 for a restarted one.
     pub instance: u32,
@@ -25,6 +27,9 @@ pub struct Proc {
     pub status: Option<ExitStatus>,
     /// Killed by the launcher on purpose (crash scenario): its exit is not a failure.
     pub killed_by_us: bool,
+    /// Runs until told to stop (a bridge): the run is over when every other process has
+    /// ended, and then services get SIGTERM.
+    pub service: bool,
     copiers: Vec<std::thread::JoinHandle<()>>,
 }
 
@@ -42,14 +47,34 @@ fn copy_lines(src: impl Read + Send + 'static, log: fs::File, echo: bool) -> std
     })
 }
 
-/// Starts `program args` in its own process group, stdout and stderr copied to
+/// How to start a child: `wrapper` (e.g. `ip netns exec NS`, empty to run it directly)
+/// followed by the program and its arguments.
+pub struct Launch<'a> {
+    pub role: &'static str,
+    pub instance: u32,
+    pub wrapper: &'a [String],
+    pub program: &'a Path,
+    pub args: &'a [String],
+    pub out: &'a Path,
+    pub service: bool,
+}
+
+/// Starts a child as `l` says, in its own process group, stdout and stderr copied to
 /// `out/stderr.log` and echoed.
-pub fn spawn(role: &'static str, instance: u32, program: &Path, args: &[String], out: &Path) -> Result<Proc, Fail> {
+pub fn launch(l: &Launch<'_>) -> Result<Proc, Fail> {
+    let Launch { role, instance, wrapper, program, args, out, service } = *l;
     fs::create_dir_all(out).map_err(|e| Fail(1, format!("--out {}: {e}", out.display())))?;
     let log_path = out.join("stderr.log");
     let log = fs::File::create(&log_path).map_err(|e| Fail(1, format!("{}: {e}", log_path.display())))?;
     let log2 = log.try_clone().map_err(|e| Fail(1, format!("{}: {e}", log_path.display())))?;
-    let mut cmd = Command::new(program);
+    let mut cmd = match wrapper.split_first() {
+        Some((w, rest)) => {
+            let mut c = Command::new(w);
+            c.args(rest).arg(program);
+            c
+        }
+        None => Command::new(program),
+    };
     cmd.args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
     // Own process group: a terminal's Ctrl-C reaches only us, and we forward it once.
     cmd.process_group(0);
@@ -69,7 +94,7 @@ pub fn spawn(role: &'static str, instance: u32, program: &Path, args: &[String],
     if let Some(e) = child.stderr.take() {
         copiers.push(copy_lines(e, log, true));
     }
-    Ok(Proc { role, instance, out: out.to_path_buf(), child, status: None, killed_by_us: false, copiers })
+    Ok(Proc { role, instance, out: out.to_path_buf(), child, status: None, killed_by_us: false, service, copiers })
 }
 
 pub fn signal(p: &Proc, sig: i32) {
@@ -119,14 +144,32 @@ impl RowCounter {
     }
 }
 
-/// A crash to carry out: SIGKILL `victim` when `csv` holds `at_rows` rows, restart it
-/// `restart_after` later with `respawn`.
+/// What a disruption does.
+pub enum Disrupt<'a> {
+    /// SIGKILL the newest process of role `victim`, later start a new one with `respawn`.
+    Kill { victim: &'static str, respawn: &'a dyn Fn() -> Result<Proc, Fail> },
+    /// `set(false)` (cut the link `what`), later `set(true)` (restore it).
+    Toggle { what: &'static str, set: &'a dyn Fn(bool) -> Result<(), String> },
+}
+
+/// A disruption to carry out when `csv` (written by the process of role `watch`) holds
+/// `at_rows` rows; undone `restart_after` later.
 pub struct Crash<'a> {
-    pub victim: &'static str,
+    pub disrupt: Disrupt<'a>,
+    pub watch: &'static str,
     pub csv: PathBuf,
     pub at_rows: u64,
     pub restart_after: Duration,
-    pub respawn: &'a dyn Fn() -> Result<Proc, Fail>,
+}
+
+impl Crash<'_> {
+    /// The killed role, or the cut link's name.
+    pub fn victim(&self) -> &'static str {
+        match self.disrupt {
+            Disrupt::Kill { victim, .. } => victim,
+            Disrupt::Toggle { what, .. } => what,
+        }
+    }
 }
 
 /// What the crash did.
@@ -161,7 +204,8 @@ fn spawn_waiter(tx: &mpsc::Sender<()>, pid: i32) {
 }
 
 /// Waits for the children. Forwards a stop request to all; when one fails (other than by our
-/// own SIGKILL), stops the others; when one completes, gives the others `grace` to finish;
+/// own SIGKILL), stops the others; when one (not a service) completes, gives the others
+/// `grace` to finish; once every process but the services has ended, stops the services;
 /// escalates to SIGKILL 10 s after a stop. Carries out `crash` if given. Returns the
 /// forwarded signal, if any, and the crash report.
 pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>>) -> (Option<i32>, Option<CrashReport>) {
@@ -173,6 +217,7 @@ pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>
     let mut stop_sent_at: Option<Instant> = None;
     let mut first_done_at: Option<Instant> = None;
     let mut killed = false;
+    let mut services_stopped = false;
     let mut report: Option<CrashReport> = None;
     // armed: waiting for the victim to reach its step; then waiting to restart
     let mut armed = crash.is_some();
@@ -201,7 +246,9 @@ pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>
                         stop_now = true;
                         break;
                     }
-                    first_done_at.get_or_insert_with(Instant::now);
+                    if !p.service {
+                        first_done_at.get_or_insert_with(Instant::now);
+                    }
                 }
             }
         }
@@ -211,65 +258,121 @@ pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>
             }
         }
         if let (true, Some(c)) = (armed, crash.as_ref()) {
-            match procs.iter_mut().rev().find(|p| p.role == c.victim) {
-                Some(v) if v.status.is_none() => {
-                    let rows = counter.as_mut().map_or(0, RowCounter::rows);
-                    if rows >= c.at_rows {
-                        // SAFETY: kill with the pid of our own, not yet reaped child.
-                        unsafe {
-                            libc::kill(v.child.id() as libc::pid_t, libc::SIGKILL);
+            let watched_running = procs.iter().rev().find(|p| p.role == c.watch).is_some_and(|p| p.status.is_none());
+            let victim = match &c.disrupt {
+                Disrupt::Kill { victim, .. } => procs.iter().rposition(|p| p.role == *victim).filter(|&i| procs[i].status.is_none()),
+                Disrupt::Toggle { .. } => None,
+            };
+            let ready = watched_running && (matches!(c.disrupt, Disrupt::Toggle { .. }) || victim.is_some());
+            if ready {
+                let rows = counter.as_mut().map_or(0, RowCounter::rows);
+                if rows >= c.at_rows {
+                    let mut failed = None;
+                    match &c.disrupt {
+                        Disrupt::Kill { victim: name, .. } => {
+                            let v = &mut procs[victim.expect("checked above")];
+                            // SAFETY: kill with the pid of our own, not yet reaped child.
+                            unsafe {
+                                libc::kill(v.child.id() as libc::pid_t, libc::SIGKILL);
+                            }
+                            v.killed_by_us = true;
+                            eprintln!("rehearse: fault: SIGKILL to the {name} at step {rows}; restart in {} ms", c.restart_after.as_millis());
                         }
-                        let at = mono_now_ns();
-                        v.killed_by_us = true;
-                        eprintln!("rehearse: fault: SIGKILL to the {} at step {rows}; restart in {} ms", c.victim, c.restart_after.as_millis());
-                        report = Some(CrashReport { victim: c.victim, rows_at_kill: rows, kill_mono_ns: at, ..CrashReport::default() });
-                        armed = false;
-                        restart_at = Some(Instant::now() + c.restart_after);
+                        Disrupt::Toggle { what, set } => match set(false) {
+                            Ok(()) => eprintln!("rehearse: fault: {what} cut at step {rows}; restored in {} ms", c.restart_after.as_millis()),
+                            Err(e) => failed = Some(e),
+                        },
+                    }
+                    let at = mono_now_ns();
+                    armed = false;
+                    match failed {
+                        None => {
+                            report = Some(CrashReport { victim: c.victim(), rows_at_kill: rows, kill_mono_ns: at, ..CrashReport::default() });
+                            restart_at = Some(Instant::now() + c.restart_after);
+                        }
+                        Some(e) => {
+                            eprintln!("rehearse: fault: cutting the {}: {e}", c.victim());
+                            report = Some(CrashReport { victim: c.victim(), note: Some(format!("not carried out: {e}")), ..CrashReport::default() });
+                        }
                     }
                 }
-                _ => {
-                    armed = false;
-                    report = Some(CrashReport {
-                        victim: c.victim,
-                        note: Some(format!("the {} ended before reaching step {}", c.victim, c.at_rows)),
-                        ..CrashReport::default()
-                    });
-                }
+            } else {
+                armed = false;
+                report = Some(CrashReport {
+                    victim: c.victim(),
+                    note: Some(format!("the {} ended before reaching step {}", if watched_running { c.victim() } else { c.watch }, c.at_rows)),
+                    ..CrashReport::default()
+                });
             }
         }
         if let (Some(t), Some(c)) = (restart_at, crash.as_ref()) {
-            let others_running = procs.iter().any(|p| p.role != c.victim && p.status.is_none());
-            if !others_running || shared::signals::stop_requested() {
-                restart_at = None;
-                if let Some(r) = report.as_mut() {
-                    r.note = Some("not restarted: the other process had ended, or a stop was requested".into());
-                }
-            } else if Instant::now() >= t {
-                restart_at = None;
-                match (c.respawn)() {
-                    Ok(p) => {
-                        spawn_waiter(&tx, p.child.id() as i32);
-                        eprintln!("rehearse: fault: restarted the {} (output in {})", c.victim, p.out.display());
-                        procs.push(p);
+            match &c.disrupt {
+                Disrupt::Kill { victim, respawn } => {
+                    let others_running = procs.iter().any(|p| p.role != *victim && !p.service && p.status.is_none());
+                    if !others_running || shared::signals::stop_requested() {
+                        restart_at = None;
                         if let Some(r) = report.as_mut() {
-                            r.restart_mono_ns = Some(mono_now_ns());
+                            r.note = Some("not restarted: the other process had ended, or a stop was requested".into());
+                        }
+                    } else if Instant::now() >= t {
+                        restart_at = None;
+                        match respawn() {
+                            Ok(p) => {
+                                spawn_waiter(&tx, p.child.id() as i32);
+                                eprintln!("rehearse: fault: restarted the {victim} (output in {})", p.out.display());
+                                procs.push(p);
+                                if let Some(r) = report.as_mut() {
+                                    r.restart_mono_ns = Some(mono_now_ns());
+                                }
+                            }
+                            Err(Fail(_, e)) => {
+                                eprintln!("rehearse: restarting the {victim}: {e}");
+                                if let Some(r) = report.as_mut() {
+                                    r.note = Some(format!("restart failed: {e}"));
+                                }
+                                stop_sent_at = Some(Instant::now());
+                                for q in procs.iter() {
+                                    signal(q, libc::SIGTERM);
+                                }
+                            }
                         }
                     }
-                    Err(Fail(_, e)) => {
-                        eprintln!("rehearse: restarting the {}: {e}", c.victim);
-                        if let Some(r) = report.as_mut() {
-                            r.note = Some(format!("restart failed: {e}"));
-                        }
-                        stop_sent_at = Some(Instant::now());
-                        for q in procs.iter() {
-                            signal(q, libc::SIGTERM);
+                }
+                Disrupt::Toggle { what, set } => {
+                    // always restored (at once when the run is ending anyway)
+                    let others_running = procs.iter().any(|p| !p.service && p.status.is_none());
+                    if Instant::now() >= t || !others_running || shared::signals::stop_requested() {
+                        restart_at = None;
+                        match set(true) {
+                            Ok(()) => {
+                                eprintln!("rehearse: fault: {what} restored");
+                                if let Some(r) = report.as_mut() {
+                                    r.restart_mono_ns = Some(mono_now_ns());
+                                }
+                            }
+                            Err(e) => {
+                                eprintln!("rehearse: restoring the {what}: {e}");
+                                if let Some(r) = report.as_mut() {
+                                    r.note = Some(format!("restore failed: {e}"));
+                                }
+                            }
                         }
                     }
                 }
             }
         }
-        if procs.iter().all(|p| p.status.is_some()) && restart_at.is_none() {
-            break;
+        if procs.iter().filter(|p| !p.service).all(|p| p.status.is_some()) && restart_at.is_none() {
+            if procs.iter().all(|p| p.status.is_some()) {
+                break;
+            }
+            if !services_stopped {
+                // plant and controller are done: the bridges have nothing left to carry
+                for p in procs.iter().filter(|p| p.service) {
+                    signal(p, libc::SIGTERM);
+                }
+                services_stopped = true;
+                stop_sent_at.get_or_insert_with(Instant::now);
+            }
         }
         if shared::signals::stop_requested() && forwarded.is_none() {
             let sig = match shared::signals::stop_signal() {
