@@ -26,6 +26,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use shared::ipc::IpcConfig;
+use shared::netns::{Host, VethPair, ADDR_A};
+
+fn loopback_forced() -> bool {
+    std::env::var_os("BRIDGE_TEST_LOOPBACK").is_some_and(|v| v == "1")
+}
 
 // ---------------------------------------------------------------------------------------------
 // harness
@@ -44,14 +49,14 @@ fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
 
-/// `plant` and `controller` (release) are other packages' binaries: build them once.
+/// `plant`, `controller` and `rehearse` (release) are other packages' binaries: build them once.
 fn build_peers() {
     static BUILD: Once = Once::new();
     BUILD.call_once(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let out = Command::new(cargo)
             .current_dir(workspace_root())
-            .args(["build", "--release", "-p", "plant", "-p", "controller", "--bin", "plant", "--bin", "controller"])
+            .args(["build", "--release", "-p", "plant", "-p", "controller", "--bin", "plant", "--bin", "controller", "--bin", "rehearse"])
             .output()
             .expect("running cargo build");
         assert!(out.status.success(), "cargo build of plant/controller failed:\n{}", String::from_utf8_lossy(&out.stderr));
@@ -151,6 +156,16 @@ impl Proc {
         }
     }
 
+    /// Waits until the log contains `needle` (panics after `limit`, or when the process ended).
+    fn wait_for_log(&mut self, needle: &str, limit: Duration) {
+        let t0 = Instant::now();
+        while !self.log_text().contains(needle) {
+            let ended = self.child.as_mut().unwrap().try_wait().unwrap();
+            assert!(ended.is_none() && t0.elapsed() < limit, "{}: no {needle:?} after {:?} ({ended:?}); log:\n{}", self.name, t0.elapsed(), self.log_text());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     fn stop(&mut self, limit: Duration) -> ExitStatus {
         self.signal(libc::SIGTERM);
         self.wait(limit)
@@ -174,84 +189,16 @@ impl Drop for Proc {
     }
 }
 
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip").args(args).output().map_err(|e| format!("ip: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
-    }
-}
-
-/// Two network namespaces joined by a veth pair (`va` in A, `vb` in B), 10.203.7.1/30 and .2.
-struct Netns {
-    a: String,
-    b: String,
-}
-
-const ADDR_A: &str = "10.203.7.1";
-const ADDR_B: &str = "10.203.7.2";
-
-impl Netns {
-    fn new() -> Result<Netns, String> {
-        if unsafe { libc::geteuid() } != 0 {
-            return Err("not root".into());
-        }
-        Self::remove_stale();
-        let n = Netns { a: unique("lmba"), b: unique("lmbb") };
-        ip(&["netns", "add", &n.a])?;
-        ip(&["netns", "add", &n.b])?;
-        ip(&["-n", &n.a, "link", "add", "va", "type", "veth", "peer", "name", "vb", "netns", &n.b])?;
-        ip(&["-n", &n.a, "addr", "add", &format!("{ADDR_A}/30"), "dev", "va"])?;
-        ip(&["-n", &n.b, "addr", "add", &format!("{ADDR_B}/30"), "dev", "vb"])?;
-        for (ns, dev) in [(&n.a, "va"), (&n.b, "vb")] {
-            ip(&["-n", ns, "link", "set", "lo", "up"])?;
-            ip(&["-n", ns, "link", "set", dev, "up"])?;
-        }
-        Ok(n)
-    }
-
-    /// Namespaces of earlier runs whose test process is gone (names carry the pid).
-    fn remove_stale() {
-        let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else { return };
-        for line in String::from_utf8_lossy(&out.stdout).lines() {
-            let name = line.split_whitespace().next().unwrap_or("");
-            let Some(rest) = name.strip_prefix("lmba").or_else(|| name.strip_prefix("lmbb")) else { continue };
-            let Some(pid) = rest.split('x').next().and_then(|p| p.parse::<i32>().ok()) else { continue };
-            if unsafe { libc::kill(pid, 0) } != 0 {
-                let _ = ip(&["netns", "del", name]);
-            }
-        }
-    }
-
-    fn cmd(&self, host: char, program: &Path) -> Command {
-        let mut c = Command::new("ip");
-        c.args(["netns", "exec", if host == 'a' { &self.a } else { &self.b }]).arg(program);
-        c
-    }
-
-    fn link(&self, up: bool) {
-        ip(&["-n", &self.a, "link", "set", "va", if up { "up" } else { "down" }]).unwrap();
-    }
-}
-
-impl Drop for Netns {
-    fn drop(&mut self) {
-        let _ = ip(&["netns", "del", &self.a]);
-        let _ = ip(&["netns", "del", &self.b]);
-    }
-}
-
 /// Where the two halves run.
 enum Hosts {
-    Netns(Netns),
+    Netns(VethPair),
     Loopback { port: u16 },
 }
 
 impl Hosts {
     /// Network namespaces where possible; `BRIDGE_TEST_LOOPBACK=1` forces loopback endpoints.
     fn new() -> Hosts {
-        let netns = if std::env::var_os("BRIDGE_TEST_LOOPBACK").is_some_and(|v| v == "1") { Err("BRIDGE_TEST_LOOPBACK=1".to_string()) } else { Netns::new() };
+        let netns = if loopback_forced() { Err("BRIDGE_TEST_LOOPBACK=1".to_string()) } else { VethPair::create("lmbt") };
         match netns {
             Ok(n) => Hosts::Netns(n),
             Err(e) => {
@@ -269,7 +216,12 @@ impl Hosts {
     fn cmd(&self, host: char, program: &str) -> Command {
         let p = exe(program);
         match self {
-            Hosts::Netns(n) => n.cmd(host, &p),
+            Hosts::Netns(n) => {
+                let w = n.exec_prefix(if host == 'a' { Host::A } else { Host::B });
+                let mut c = Command::new(&w[0]);
+                c.args(&w[1..]).arg(p);
+                c
+            }
             Hosts::Loopback { .. } => Command::new(p),
         }
     }
@@ -464,9 +416,9 @@ fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
     let mut bb2 = None;
     match &l.hosts {
         Hosts::Netns(n) => {
-            n.link(false);
+            n.set_link(false).unwrap();
             std::thread::sleep(Duration::from_millis(2500));
-            n.link(true);
+            n.set_link(true).unwrap();
         }
         Hosts::Loopback { .. } => {
             bb.signal(libc::SIGKILL);
@@ -586,19 +538,23 @@ fn an_unreachable_far_end_looks_like_no_controller() {
     let l = Layout::new("unreach");
     // only the plant side runs; nothing listens for it
     let mut c = l.hosts.cmd('a', "bridge");
-    c.args(["--role", "plant-side", "--prefix", &l.prefix_a.0, "--name", &l.name, "--max-runtime-s", "30"])
+    c.args(["--role", "plant-side", "--prefix", &l.prefix_a.0, "--name", &l.name, "--max-runtime-s", "90"])
         .args(["--connect", &l.hosts.endpoint()])
         .arg("--out")
         .arg(l.dir.path("bridge-a"));
     let mut ba = Proc::spawn("bridge-a", c, &l.dir.0);
+    // The plant lives only 2 s: start it once the bridge watches the prefix (on a loaded
+    // machine, starting Zenoh can take longer than the plant's whole life).
+    ba.wait_for_log("bridge: plant-side on prefix", Duration::from_secs(60));
     let mut pc = l.hosts.cmd('a', "plant");
     pc.args(["--prefix", &l.prefix_a.0, "--controller-timeout-s", "2", "--duration", "1"]).arg("--out").arg(l.dir.path("plant"));
     let mut plant = Proc::spawn("plant", pc, &l.dir.0);
     let st = plant.wait(Duration::from_secs(30));
     assert!(!st.success());
     assert!(plant.log_text().contains("did not appear"), "{}", plant.log_text());
-    assert!(ba.stop(Duration::from_secs(10)).success());
+    assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
     let a = l.json("bridge-a/bridge_summary.json");
+    assert_eq!(a["end"], "stopped", "{a}");
     assert_eq!(u(&a, "/link/remote_bridge_ups"), 0);
     assert_eq!(u(&a, "/link/local_peer_ups"), 1, "{a}");
     assert_eq!(u(&a, "/frames/sent"), 0);
@@ -620,4 +576,124 @@ fn bad_arguments_exit_2_naming_the_option() {
         assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(needle), "{args:?}: {err}");
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// `rehearse --two-host`: the launcher's two-host mode
+
+/// Runs `rehearse ARGS --out DIR/<out> --no-plots` (not through cargo: it finds `plant`,
+/// `controller` and `bridge` next to itself) and returns its exit code, its output and, when
+/// written, summary.json and timing.json.
+fn rehearse(dir: &Scratch, out: &str, args: &[&str]) -> (Option<i32>, String, Option<Value>, Option<Value>) {
+    let mut c = Command::new(exe("rehearse"));
+    c.args(args).arg("--no-plots").arg("--out").arg(dir.path(out));
+    let mut p = Proc::spawn(&format!("rehearse-{out}"), c, &dir.0);
+    let status = p.wait(Duration::from_secs(180));
+    let read = |name: &str| std::fs::read_to_string(dir.path(out).join(name)).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
+    (status.code(), p.log_text(), read("summary.json"), read("timing.json"))
+}
+
+fn netns_possible() -> bool {
+    !loopback_forced() && VethPair::unavailable().is_none()
+}
+
+/// The paper's scenario in lockstep on two hosts: every sample crosses Zenoh, the result is the
+/// one-host rehearsal's to the last digit, and the report adds the bridges' own latencies.
+#[test]
+fn rehearse_on_two_hosts_tracks_the_paper_scenario_like_one_host_and_reports_the_bridge() {
+    let _s = serial();
+    let dir = Scratch::new("rh2");
+    let layout = if netns_possible() { "netns" } else { "loopback" };
+    let (code1, log1, one, _) = rehearse(&dir, "one", &["--solver", "ipm"]);
+    assert_eq!(code1, Some(0), "{log1}");
+    let (code2, log2, two, timing) = rehearse(&dir, "two", &["--solver", "ipm", "--two-host", layout]);
+    assert_eq!(code2, Some(0), "{log2}");
+    let (one, two, timing) = (one.unwrap(), two.unwrap(), timing.unwrap());
+    for k in ["gamma0", "settle_time_s", "final_position_error_m", "max_input_norm", "steps", "plant_answered", "plant_final_state"] {
+        assert_eq!(one[k], two[k], "{k}: one host {} vs two hosts {}", one[k], two[k]);
+    }
+    assert!(f(&two, "/final_position_error_m") < 0.02, "{two}");
+    assert_eq!(two["two_host"]["layout"], layout);
+    // 200 periods + the final sample each way, none lost, on prefixes of their own
+    assert_eq!(u(&two, "/two_host/plant_side/frames_sent"), 201, "{}", two["two_host"]);
+    assert_eq!(u(&two, "/two_host/controller_side/frames_sent"), 201, "{}", two["two_host"]);
+    assert_eq!(u(&two, "/two_host/plant_side/frame_gaps") + u(&two, "/two_host/controller_side/frame_gaps"), 0);
+    let bridges = two["exit_codes_all"]["bridges"].as_array().unwrap();
+    assert_eq!(bridges.len(), 2);
+    assert!(bridges.iter().all(|b| b["exit"] == 0), "{bridges:?}");
+    assert!(u(&timing, "/bridge/plant_side/remote_round_trip_us/n") >= 200, "{timing}");
+    assert!(u(&timing, "/bridge/controller_side/local_turnaround_us/n") >= 200, "{timing}");
+    // the part beyond host A is part of the plant's round trip
+    assert!(f(&timing, "/bridge/plant_side/remote_round_trip_us/p50") < f(&timing, "/round_trip_us/p50"), "{timing}");
+    assert!(log2.contains("two hosts") && log2.contains("A beyond host A") && log2.contains("B controller"), "{log2}");
+    eprintln!(
+        "rehearse two hosts ({layout}, lockstep): round trip p50 {:.0} us p99 {:.0} us (one host {:.0} / {:.0} us)",
+        f(&timing, "/round_trip_us/p50"),
+        f(&timing, "/round_trip_us/p99"),
+        f(&one, "/timing/round_trip_us/p50"),
+        f(&one, "/timing/round_trip_us/p99")
+    );
+}
+
+/// Checks common to the two rehearsed link faults: the plant's watchdog tripped within the
+/// bound of the README's fault matrix (+ the tests' slack) measured from the fault itself, the
+/// controller lost its plant, and the loop resumed and tracks again.
+fn assert_tripped_and_resumed(s: &Value, what: &str) {
+    assert!(u(s, "/faults/watchdog_trips") >= 1, "{what}: {}", s["faults"]);
+    let bound = f(s, "/faults/detect_bound_ms/plant") + 500.0;
+    let detect = f(s, "/faults/kill/kill_to_safe_state_ms");
+    assert!(detect > 0.0 && detect <= bound, "{what}: safe state {detect} ms after the fault, bound {bound} ms");
+    assert!(u(s, "/faults/plant_lost") >= 1, "{what}: {}", s["faults"]);
+    assert!(u(s, "/faults/controller_lost") >= 1, "{what}: {}", s["faults"]);
+    assert!(f(s, "/faults/kill/restarted_after_ms") > 0.0, "{what}: {}", s["faults"]["kill"]);
+    // the periods after the fault were answered again (30 s of plant time at 2x)
+    let answered = u(s, "/plant_answered");
+    assert!(answered >= 200, "{what}: only {answered} of 300 periods answered");
+    let err = f(s, "/final_position_error_m");
+    assert!(err < 0.05, "{what}: final position error {err} m");
+    assert_eq!(u(s, "/torques_above_umax"), 0);
+}
+
+/// `--fault link-cut` (veth down 1.5 s) and `--fault bridge-crash` (SIGKILL of the plant-side
+/// bridge, restarted after 0.5 s) in realtime at 2x: each trips the plant's watchdog like a
+/// dead controller and the loop resumes. Without namespaces, link-cut is refused (exit 2).
+#[test]
+fn rehearse_on_two_hosts_a_cut_link_or_a_killed_bridge_trips_the_watchdog_and_the_loop_resumes() {
+    let _s = serial();
+    let dir = Scratch::new("rhf");
+    let common = ["--solver", "ipm", "--mode", "realtime", "--time-scale", "2", "--duration", "30", "--fault-step", "40"];
+    if netns_possible() {
+        let mut args = common.to_vec();
+        args.extend(["--two-host", "netns", "--fault", "link-cut", "--fault-ms", "1500"]);
+        let (code, log, s, _) = rehearse(&dir, "cut", &args);
+        assert_eq!(code, Some(0), "{log}");
+        let s = s.unwrap();
+        assert_eq!(s["faults"]["kill"]["victim"], "link");
+        assert_tripped_and_resumed(&s, "link cut");
+        // the bridges saw the link go (after the lease) and come back
+        for side in ["plant_side", "controller_side"] {
+            assert!(u(&s, &format!("/two_host/{side}/remote_bridge_downs")) >= 1, "{}", s["two_host"]);
+            assert!(u(&s, &format!("/two_host/{side}/remote_bridge_ups")) >= 2, "{}", s["two_host"]);
+        }
+        let loss = s["two_host"]["plant_side"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
+        assert!(loss >= 900.0 && loss < 1600.0, "link loss reported {loss} ms after the last frame (lease 1000 ms)");
+        eprintln!("rehearse link cut: safe state {:.0} ms after the cut, loss reported after {loss:.0} ms", f(&s, "/faults/kill/kill_to_safe_state_ms"));
+    } else {
+        let mut args = common.to_vec();
+        args.extend(["--two-host", "loopback", "--fault", "link-cut"]);
+        let (code, log, _, _) = rehearse(&dir, "cut", &args);
+        assert_eq!(code, Some(2), "{log}");
+        assert!(log.contains("--fault link-cut") && log.contains("veth"), "{log}");
+    }
+    let mut args = common.to_vec();
+    args.extend(["--two-host", "auto", "--fault", "bridge-crash"]);
+    let (code, log, s, _) = rehearse(&dir, "crash", &args);
+    assert_eq!(code, Some(0), "{log}");
+    let s = s.unwrap();
+    assert_eq!(s["faults"]["kill"]["victim"], "bridge-plant-side");
+    assert_tripped_and_resumed(&s, "bridge crash");
+    let bridges = s["exit_codes_all"]["bridges"].as_array().unwrap();
+    let exits: Vec<(String, u64)> = bridges.iter().map(|b| (b["role"].as_str().unwrap().to_string(), b["exit"].as_u64().unwrap())).collect();
+    assert!(exits.contains(&("bridge-plant-side".into(), 137)) && exits.iter().filter(|e| e.1 == 0).count() == 2, "{exits:?}");
+    eprintln!("rehearse bridge crash: safe state {:.0} ms after the kill", f(&s, "/faults/kill/kill_to_safe_state_ms"));
 }
