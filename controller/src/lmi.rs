@@ -19,7 +19,7 @@
 //! stored, explicit zeros included, so a solver set up once can take new values each step.
 
 use heapless::Vec as HVec;
-use nalgebra::{DMatrix, Matrix2, Matrix2x5, Matrix5, Matrix5x2, SymmetricEigen, Vector5};
+use nalgebra::{DMatrix, Matrix2, Matrix2x5, Matrix5, Matrix5x2, SMatrix, SymmetricEigen, Vector5};
 
 pub const N: usize = 5;
 pub const M: usize = 2;
@@ -305,48 +305,76 @@ fn emit_q_diagonal(
     }
 }
 
-/// Assembles the blocks directly from (Q, Y, gamma) with matrix algebra, independently of the
-/// entry lists: used to verify solutions and to test the assembly.
-pub fn blocks_from_solution(data: &ProblemData, s: &LmiSolution) -> Vec<DMatrix<f64>> {
-    let mut out = Vec::with_capacity(2 + data.vertices.len());
-    let mut b0 = DMatrix::zeros(1 + N, 1 + N);
-    b0[(0, 0)] = 1.0;
+/// Block 0, LMI (16), from (Q, Y, gamma) by matrix algebra.
+pub type Block16 = SMatrix<f64, { 1 + N }, { 1 + N }>;
+/// Block 1, LMI (13).
+pub type Block13 = SMatrix<f64, { M + N }, { M + N }>;
+/// Block 2 + j, LMI (12) at vertex j.
+pub type Block12 = SMatrix<f64, VERTEX_BLOCK_DIM, VERTEX_BLOCK_DIM>;
+
+pub fn lmi16_block(data: &ProblemData, s: &LmiSolution) -> Block16 {
+    let mut b = Block16::zeros();
+    b[(0, 0)] = 1.0;
     for i in 0..N {
-        b0[(0, 1 + i)] = data.e[i];
-        b0[(1 + i, 0)] = data.e[i];
+        b[(0, 1 + i)] = data.e[i];
+        b[(1 + i, 0)] = data.e[i];
     }
-    b0.view_mut((1, 1), (N, N)).copy_from(&s.q);
-    out.push(b0);
+    b.fixed_view_mut::<N, N>(1, 1).copy_from(&s.q);
+    b
+}
 
-    let mut b1 = DMatrix::zeros(M + N, M + N);
+pub fn lmi13_block(data: &ProblemData, s: &LmiSolution) -> Block13 {
+    let mut b = Block13::zeros();
     let u2 = data.u_tilde_max * data.u_tilde_max;
-    b1[(0, 0)] = u2;
-    b1[(1, 1)] = u2;
-    b1.view_mut((0, M), (M, N)).copy_from(&s.y);
-    b1.view_mut((M, 0), (N, M)).copy_from(&s.y.transpose());
-    b1.view_mut((M, M), (N, N)).copy_from(&s.q);
-    out.push(b1);
+    for i in 0..M {
+        b[(i, i)] = u2;
+    }
+    b.fixed_view_mut::<M, N>(0, M).copy_from(&s.y);
+    b.fixed_view_mut::<N, M>(M, 0).copy_from(&s.y.transpose());
+    b.fixed_view_mut::<N, N>(M, M).copy_from(&s.q);
+    b
+}
 
+pub fn lmi12_block(data: &ProblemData, vx: &Vertex, s: &LmiSolution) -> Block12 {
+    let mut m = Block12::zeros();
+    let aqby = vx.a * s.q + vx.b * s.y;
+    let q1q = data.q1_sqrt * s.q;
+    let ry = data.r_sqrt * s.y;
+    m.fixed_view_mut::<N, N>(0, 0).copy_from(&s.q);
+    m.fixed_view_mut::<N, N>(N, 0).copy_from(&aqby);
+    m.fixed_view_mut::<N, N>(0, N).copy_from(&aqby.transpose());
+    m.fixed_view_mut::<N, N>(N, N).copy_from(&s.q);
+    m.fixed_view_mut::<N, N>(2 * N, 0).copy_from(&q1q);
+    m.fixed_view_mut::<N, N>(0, 2 * N).copy_from(&q1q.transpose());
+    m.fixed_view_mut::<M, N>(3 * N, 0).copy_from(&ry);
+    m.fixed_view_mut::<N, M>(0, 3 * N).copy_from(&ry.transpose());
+    for i in 0..(N + M) {
+        m[(2 * N + i, 2 * N + i)] = s.gamma;
+    }
+    m
+}
+
+/// Assembles the blocks directly from (Q, Y, gamma) with matrix algebra, independently of the
+/// entry lists: used to test the assembly (verification uses the static-size blocks above
+/// directly, so it allocates nothing).
+pub fn blocks_from_solution(data: &ProblemData, s: &LmiSolution) -> Vec<DMatrix<f64>> {
+    let dynamic = |rows: usize, slice: &[f64]| DMatrix::from_column_slice(rows, rows, slice);
+    let mut out = Vec::with_capacity(2 + data.vertices.len());
+    out.push(dynamic(1 + N, lmi16_block(data, s).as_slice()));
+    out.push(dynamic(M + N, lmi13_block(data, s).as_slice()));
     for vx in &data.vertices {
-        let d = VERTEX_BLOCK_DIM;
-        let mut m = DMatrix::zeros(d, d);
-        let aqby = vx.a * s.q + vx.b * s.y;
-        let q1q = data.q1_sqrt * s.q;
-        let ry = data.r_sqrt * s.y;
-        m.view_mut((0, 0), (N, N)).copy_from(&s.q);
-        m.view_mut((N, 0), (N, N)).copy_from(&aqby);
-        m.view_mut((0, N), (N, N)).copy_from(&aqby.transpose());
-        m.view_mut((N, N), (N, N)).copy_from(&s.q);
-        m.view_mut((2 * N, 0), (N, N)).copy_from(&q1q);
-        m.view_mut((0, 2 * N), (N, N)).copy_from(&q1q.transpose());
-        m.view_mut((3 * N, 0), (M, N)).copy_from(&ry);
-        m.view_mut((0, 3 * N), (N, M)).copy_from(&ry.transpose());
-        for i in 0..(N + M) {
-            m[(2 * N + i, 2 * N + i)] = s.gamma;
-        }
-        out.push(m);
+        out.push(dynamic(VERTEX_BLOCK_DIM, lmi12_block(data, vx, s).as_slice()));
     }
     out
+}
+
+/// lambda_min(m) / max(1, max |m entry|), for a block of any static size.
+macro_rules! scaled_min_eigenvalue {
+    ($m:expr) => {{
+        let m = $m;
+        let scale = m.iter().fold(1.0f64, |a, v| a.max(v.abs()));
+        SymmetricEigen::new(m).eigenvalues.min() / scale
+    }};
 }
 
 /// Result of checking a candidate solution against every LMI block.
@@ -367,12 +395,16 @@ pub fn verify(data: &ProblemData, s: &LmiSolution, tolerance: f64) -> Verificati
     let finite = s.q.iter().chain(s.y.iter()).all(|v| v.is_finite()) && s.gamma.is_finite();
     let mut worst = (f64::INFINITY, 0usize);
     if finite {
-        for (b, m) in blocks_from_solution(data, s).into_iter().enumerate() {
-            let scale = m.iter().fold(1.0f64, |a, v| a.max(v.abs()));
-            let lambda = SymmetricEigen::new(m).eigenvalues.min() / scale;
+        // static sizes: no allocation on the control path
+        let mut consider = |b: usize, lambda: f64| {
             if lambda < worst.0 {
                 worst = (lambda, b);
             }
+        };
+        consider(0, scaled_min_eigenvalue!(lmi16_block(data, s)));
+        consider(1, scaled_min_eigenvalue!(lmi13_block(data, s)));
+        for (j, vx) in data.vertices.iter().enumerate() {
+            consider(2 + j, scaled_min_eigenvalue!(lmi12_block(data, vx, s)));
         }
     }
     let q_min = if finite { s.q.symmetric_eigenvalues().min() } else { f64::NAN };

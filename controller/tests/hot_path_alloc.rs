@@ -73,6 +73,30 @@ fn hot_path_pieces_allocate_nothing_after_warm_up() {
     );
 }
 
+/// The online law with the structure-exploiting IPM: solve, verification (static-size blocks)
+/// and the output stage allocate nothing per step, on the closed loop of the paper's scenario.
+#[test]
+fn the_online_ipm_law_allocates_nothing_per_step() {
+    controller::blas::single_threaded();
+    let config = Config::default();
+    let gains = config.nominal().gains();
+    let spec = model_spec(&config, Formulation::ReferenceFrame, VertexSet::Independent);
+    let mut law = RhcController::new(&config, spec, SolverKind::Ipm.make(), None);
+    let mut z = config.simulation.initial_state();
+    let mut k = 0usize;
+    let mut fresh = 0usize;
+    let mut step = || {
+        let t = k as f64 * config.simulation.period_s;
+        let out = law.update(t, &z);
+        fresh += usize::from(out.gamma.is_some());
+        z = integrate_zoh(&gains, &z, &out.u, config.simulation.period_s, config.simulation.rk4_substeps);
+        k += 1;
+    };
+    assert_eq!(allocations(5, 60, &mut step), 0, "online law, ipm");
+    // the steps counted were real solves, not fallbacks
+    assert_eq!(fresh, 65);
+}
+
 #[test]
 fn receiving_allocates_nothing_and_publishing_once() {
     let prefix = format!("alloc{}x{}", std::process::id(), shared::contract::mono_now_ns() % 1_000_000_000);
