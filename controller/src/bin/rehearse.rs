@@ -909,14 +909,14 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     summary.insert("torques_above_umax".into(), faults["torques_above_umax"].clone());
     summary.insert("faults".into(), faults.clone());
     summary.insert("exit_codes".into(), json!({"plant": exit_code_of(plant_status), "controller": exit_code_of(ctl_status)}));
-    summary.insert(
-        "exit_codes_all".into(),
-        json!({
-            "plant": plants.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
-            "controller": ctls.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
-            "bridges": procs.iter().filter(|p| p.service).map(|p| json!({"role": p.role, "instance": p.instance, "exit": exit_code_of(p.status)})).collect::<Vec<_>>(),
-        }),
-    );
+    let mut all_codes = json!({
+        "plant": plants.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
+        "controller": ctls.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
+    });
+    if hosts.is_some() {
+        all_codes["bridges"] = procs.iter().filter(|p| p.service).map(|p| json!({"role": p.role, "instance": p.instance, "exit": exit_code_of(p.status)})).collect();
+    }
+    summary.insert("exit_codes_all".into(), all_codes);
     summary.insert("ends".into(), json!({"plant": get(&plant_sum, "end"), "controller": get(&ctl_sum, "end")}));
     summary.insert("rt".into(), json!({"plant": get(&plant_sum, "rt"), "controller": get(&ctl_sum, "rt")}));
     summary.insert(
@@ -1017,6 +1017,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     if let Some(r) = &crash_report {
         let restarted = faults.pointer("/kill/restarted_after_ms").and_then(Value::as_f64);
         let detect = faults.pointer("/kill/kill_to_safe_state_ms").and_then(Value::as_f64);
+        let lost = faults.pointer("/kill/kill_to_plant_lost_ms").and_then(Value::as_f64);
         let link = r.victim == "link";
         println!(
             "               {} {} at step {}{}{}",
@@ -1026,6 +1027,9 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
             restarted.map_or(if link { ", not restored".into() } else { ", not restarted".into() }, |ms| format!(", {} after {ms:.0} ms", if link { "restored" } else { "restarted" })),
             detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the {}", if link { "cut" } else { "kill" })),
         );
+        if let Some(ms) = lost {
+            println!("               the controller declared its plant lost {ms:.1} ms after the {}", if link { "cut" } else { "kill" });
+        }
         if let Some(n) = &r.note {
             println!("               {n}");
         }
