@@ -145,8 +145,26 @@ pub fn verdict_of(out: &ControlOutput) -> u32 {
     }
 }
 
+/// Most fault events kept in the summary (the counters count them all).
+pub const MAX_EVENTS: usize = 64;
+
+/// One fault-related event on the host's `CLOCK_MONOTONIC` (the launcher times a kill of the
+/// plant against these).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ControllerEvent {
+    /// `plant_lost`, `plant_back` (states again after a loss), `new_plant_run`, `state_rejected`.
+    pub kind: &'static str,
+    /// `state_rejected`: the rejection cause; otherwise empty.
+    pub cause: &'static str,
+    /// The state's sequence number (`plant_lost`: the last one received).
+    pub seq: u64,
+    pub mono_ns: u64,
+    /// Time since the last accepted state, ms.
+    pub since_last_state_ms: f64,
+}
+
 /// Controller-side fault figures (the launcher merges them with the plant's).
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct ControllerFaults {
     /// State samples rejected before the solver, by cause.
     pub rejected_samples: RejectionCounts,
@@ -160,6 +178,10 @@ pub struct ControllerFaults {
     pub max_detect_ms: f64,
     /// Faults this process injected into its own torques (test scenarios).
     pub injected: u64,
+    /// The first [`MAX_EVENTS`] events (preallocated: recording one allocates nothing).
+    pub events: Vec<ControllerEvent>,
+    /// Events not kept.
+    pub events_dropped: u64,
 }
 
 #[derive(Serialize)]
@@ -263,7 +285,7 @@ impl<'a> Session<'a> {
             duplicates: 0,
             clamped: 0,
             above_umax: 0,
-            faults: ControllerFaults::default(),
+            faults: ControllerFaults { events: Vec::with_capacity(MAX_EVENTS), ..ControllerFaults::default() },
             rt,
             seeded: None,
             lost: false,
@@ -350,12 +372,14 @@ impl<'a> Session<'a> {
                 eprintln!("controller: new plant run {:#x}; resynchronising", sample.plant_run_id);
                 self.faults.reconnects += 1;
             }
+            self.event("new_plant_run", "", sample.seq, received_ns);
             self.plant_run = Some(sample.plant_run_id);
             self.plant_runs_seen += 1;
             self.last_seq = None;
         }
         if let Err(why) = check_state(&sample, &self.config.safety, self.last_seq, received_ns) {
             self.faults.rejected_samples.add(why);
+            self.event("state_rejected", why.name(), sample.seq, received_ns);
             if why == Rejection::Sequence {
                 // Already answered: a repeat needs no second answer.
                 self.duplicates += 1;
@@ -371,6 +395,9 @@ impl<'a> Session<'a> {
             self.faults.sequence_gaps += sample.seq - last - 1;
         }
         self.last_seq = Some(sample.seq);
+        if self.lost {
+            self.event("plant_back", "", sample.seq, received_ns);
+        }
         self.last_state_ns = received_ns;
         self.lost = false;
         if sample.has(state_flags::FINAL) {
@@ -427,6 +454,15 @@ impl<'a> Session<'a> {
         Ok(Handled::Continue)
     }
 
+    fn event(&mut self, kind: &'static str, cause: &'static str, seq: u64, now: u64) {
+        if self.faults.events.len() < MAX_EVENTS {
+            let since_last_state_ms = if self.last_state_ns > 0 { now.saturating_sub(self.last_state_ns) as f64 / 1e6 } else { 0.0 };
+            self.faults.events.push(ControllerEvent { kind, cause, seq, mono_ns: now, since_last_state_ms });
+        } else {
+            self.faults.events_dropped += 1;
+        }
+    }
+
     /// Counts one loss per absence: a stalled plant that stays away across several timeouts
     /// is one event, timed from its last state.
     fn plant_lost(&mut self) {
@@ -435,6 +471,7 @@ impl<'a> Session<'a> {
         }
         self.lost = true;
         self.faults.plant_lost += 1;
+        self.event("plant_lost", "", self.last_seq.unwrap_or(0), mono_now_ns());
         if self.last_state_ns > 0 {
             let ms = mono_now_ns().saturating_sub(self.last_state_ns) as f64 / 1e6;
             self.faults.max_detect_ms = self.faults.max_detect_ms.max(ms);
@@ -477,7 +514,7 @@ impl<'a> Session<'a> {
             torques_above_umax: self.above_umax,
             plant_runs_seen: self.plant_runs_seen,
             duplicate_samples: self.duplicates,
-            faults: self.faults,
+            faults: self.faults.clone(),
             initial_gain: self.seeded,
             solve_us: self.solve_rec.stats(),
             step_us: self.step_rec.stats(),

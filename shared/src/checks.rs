@@ -21,6 +21,19 @@ pub enum Rejection {
     Contract,
 }
 
+impl Rejection {
+    /// The cause's key in [`RejectionCounts`] (`nan`, `out_of_range`, ...).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Rejection::Nan => "nan",
+            Rejection::OutOfRange => "out_of_range",
+            Rejection::Sequence => "sequence",
+            Rejection::Stale => "stale",
+            Rejection::Contract => "contract",
+        }
+    }
+}
+
 /// Rejections by cause (the `rejected_samples` object of the summaries).
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
 pub struct RejectionCounts {

@@ -153,9 +153,14 @@ fn plant_crash_kill_9_the_controller_sees_it_lost_and_a_restarted_plant_resumes_
     assert_eq!(u64_at(f, "/reconnects"), 1, "{f}");
     let detect = f64_at(f, "/controller_max_detect_ms");
     assert!((STATE_TIMEOUT_MS * 0.9..=CONTROLLER_BOUND_MS).contains(&detect), "plant loss detected after {detect} ms (bound {CONTROLLER_BOUND_MS})");
-    eprintln!("plant crash: controller declared the plant lost {detect:.1} ms after its last state");
+    // timed from the kill itself (the controller's events, on the host's monotonic clock)
+    let from_kill = f64_at(f, "/kill/kill_to_plant_lost_ms");
+    assert!(from_kill > 0.0 && from_kill <= CONTROLLER_BOUND_MS, "plant lost {from_kill} ms after the kill (bound {CONTROLLER_BOUND_MS})");
+    eprintln!("plant crash: controller declared the plant lost {detect:.1} ms after its last state, {from_kill:.1} ms after the kill");
     let ctl = read_json(&dir.join("controller/summary.json"));
     assert_eq!(ctl["plant_runs_seen"], 2);
+    let kinds: Vec<&str> = ctl["faults"]["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["new_plant_run", "plant_lost", "new_plant_run", "plant_back"], "{}", ctl["faults"]["events"]);
 
     // the restarted plant resumed from the killed one's last logged period, exactly
     let p1 = plant_rows(&dir.join("plant/plant.csv"));

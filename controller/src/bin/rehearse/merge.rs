@@ -270,6 +270,18 @@ pub fn faults(inj: &Injection<'_>, plants: &[Value], controllers: &[Value]) -> V
                 _ => Value::Null,
             }
         };
+        // the controller's reaction (not when the controller itself was killed)
+        let lost_at = controllers
+            .iter()
+            .flat_map(|c| c.pointer("/faults/events").and_then(Value::as_array).cloned().unwrap_or_default())
+            .filter(|e| e["kind"] == "plant_lost")
+            .filter_map(|e| e["mono_ns"].as_u64())
+            .filter(|t| *t >= c.kill_mono_ns)
+            .min();
+        let kill_to_plant_lost = match (c.kill_mono_ns, lost_at) {
+            (k, Some(t)) if k > 0 && c.victim != "controller" => json!((t - k) as f64 / 1e6),
+            _ => Value::Null,
+        };
         kill = json!({
             "victim": c.victim,
             "rows_at_kill": c.rows_at_kill,
@@ -278,6 +290,7 @@ pub fn faults(inj: &Injection<'_>, plants: &[Value], controllers: &[Value]) -> V
             "restarted_after_ms": c.restart_mono_ns.map(|r| (r.saturating_sub(c.kill_mono_ns)) as f64 / 1e6),
             "kill_to_safe_state_ms": after("safe_state_entry"),
             "kill_to_controller_gone_ms": after("controller_gone"),
+            "kill_to_plant_lost_ms": kill_to_plant_lost,
             "note": c.note,
         });
     }
