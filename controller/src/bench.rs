@@ -28,7 +28,7 @@ use crate::law::{model_spec, ControlLaw, RhcController};
 use crate::offline::{simulate_case, SolverKind};
 use crate::records::{write_row, Percentiles, StepRecord};
 use crate::run::DeadlineMonitor;
-use crate::solver::{solve_and_verify, SolveStatus};
+use crate::solver::{solve_and_verify, RawStatus, SolveStatus};
 
 pub struct BenchOptions {
     pub out: PathBuf,
@@ -70,6 +70,11 @@ pub struct Ratio {
     pub p99_ratio: f64,
     /// Largest |gamma difference| / max(gamma, 1) over states both solved.
     pub max_gamma_rel_diff: f64,
+    /// The same over the states where clarabel reported Solved (not AlmostSolved: its reduced
+    /// accuracy tolerances), i.e. how the solvers agree where the reference is at full accuracy.
+    pub max_gamma_rel_diff_reference_solved: f64,
+    /// States both accepted on which clarabel reported AlmostSolved.
+    pub reference_almost_solved: usize,
 }
 
 #[derive(Serialize, Default)]
@@ -144,7 +149,7 @@ fn time_solves(
     formulation: Formulation,
     vertices: VertexSet,
     solver: SolverKind,
-) -> (SolveFigures, Vec<Option<f64>>) {
+) -> (SolveFigures, Vec<Option<(f64, bool)>>) {
     let spec = model_spec(config, formulation, vertices);
     let reference = config.reference.reference();
     let nominal = config.nominal().gains();
@@ -164,7 +169,8 @@ fn time_solves(
             SolveStatus::Infeasible => infeasible += 1,
             _ => other += 1,
         }
-        gammas.push(out.accepted.map(|a| a.0.gamma));
+        // (gamma, the solver only reached its reduced "almost solved" accuracy)
+        gammas.push(out.accepted.map(|a| (a.0.gamma, out.raw == RawStatus::AlmostSolved)));
     }
     let p = Percentiles::of(&us);
     let it = Percentiles::of(&its);
@@ -181,7 +187,7 @@ fn time_solves(
         max: p.max,
         iterations_p50: it.p50,
         iterations_max: it.max,
-        gamma0: gammas.first().copied().flatten(),
+        gamma0: gammas.first().copied().flatten().map(|g| g.0),
     };
     (figures, gammas)
 }
@@ -446,14 +452,18 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
         }
         if let Some((ref_solver, rp50, rp99, rg)) = per_solver.iter().find(|p| p.0 == SolverKind::Clarabel) {
             for (solver, p50, p99, g) in per_solver.iter().filter(|p| p.0 != SolverKind::Clarabel) {
-                let diff = rg
+                // (difference, clarabel was only almost solved) over the states both accepted
+                let both: Vec<(f64, bool)> = rg
                     .iter()
                     .zip(g)
                     .filter_map(|(a, b)| Some((a.as_ref()?, b.as_ref()?)))
                     // Relative for gamma >= 1, absolute below: near the origin gamma -> 0 and
                     // both solvers' tolerances are absolute, so a pure ratio means nothing there.
-                    .map(|(a, b)| (a - b).abs() / a.abs().max(1.0))
-                    .fold(0.0, f64::max);
+                    .map(|(a, b)| ((a.0 - b.0).abs() / a.0.abs().max(1.0), a.1))
+                    .collect();
+                let diff = both.iter().map(|d| d.0).fold(0.0, f64::max);
+                let diff_solved = both.iter().filter(|d| !d.1).map(|d| d.0).fold(0.0, f64::max);
+                let almost = both.iter().filter(|d| d.1).count();
                 ratios.push(Ratio {
                     formulation: f.name(),
                     vertices: if f == Formulation::Printed { "paper-4" } else { v.name() },
@@ -462,6 +472,8 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
                     p50_ratio: rp50 / p50,
                     p99_ratio: rp99 / p99,
                     max_gamma_rel_diff: diff,
+                    max_gamma_rel_diff_reference_solved: diff_solved,
+                    reference_almost_solved: almost,
                 });
             }
         }
@@ -534,12 +546,19 @@ pub fn table_text(r: &BenchReport) -> String {
         );
     }
     if !r.solver_ratios.is_empty() {
-        let _ = writeln!(s, "\nspeed-up against clarabel      solver            p50 x    p99 x   max |dgamma|/max(gamma,1)");
+        let _ = writeln!(s, "\nspeed-up against clarabel      solver            p50 x    p99 x   max |dgamma|/max(gamma,1): all   clarabel Solved   (AlmostSolved states)");
         for q in &r.solver_ratios {
             let _ = writeln!(
                 s,
-                "{:<16} {:<13} {:<17} {:>6.1} {:>8.1}   {:.2e}",
-                q.formulation, q.vertices, q.solver, q.p50_ratio, q.p99_ratio, q.max_gamma_rel_diff
+                "{:<16} {:<13} {:<17} {:>6.1} {:>8.1}   {:>28.2e}   {:>15.2e}   ({})",
+                q.formulation,
+                q.vertices,
+                q.solver,
+                q.p50_ratio,
+                q.p99_ratio,
+                q.max_gamma_rel_diff,
+                q.max_gamma_rel_diff_reference_solved,
+                q.reference_almost_solved
             );
         }
     }
