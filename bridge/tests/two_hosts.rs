@@ -343,6 +343,41 @@ fn direct_lockstep(dir: &Path, duration: &str) -> PathBuf {
     out_p.join("plant.csv")
 }
 
+/// The four processes of a realtime run (30 s of plant time at 2x: 15 s wall, 50 ms periods),
+/// returned once the loop has run for 20 periods and 2 s more: (bridge A, bridge B,
+/// controller, plant).
+fn running_realtime_loop(l: &Layout) -> (Proc, Proc, Proc, Proc) {
+    let ba = l.bridge("plant-side", "bridge-a", &[]);
+    let bb = l.bridge("controller-side", "bridge-b", &[]);
+    let ctl = l.controller(&["--duration", "30"]);
+    let plant = l.plant(&["--mode", "realtime", "--time-scale", "2", "--duration", "30"]);
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(l.dir.path("plant/plant.csv")).is_ok_and(|t| t.lines().count() > 20) {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the loop did not start:\n{}\n{}", plant.log_text(), ba.log_text());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    (ba, bb, ctl, plant)
+}
+
+/// After an outage: the plant completed, held at least `min_held` periods, its watchdog
+/// tripped and it saw its controller gone; then the loop resumed (100 answered periods after
+/// the last unanswered one) and tracks again. Returns (held, final error).
+fn assert_outage_then_resumed(l: &Layout, min_held: u64) -> (u64, f64) {
+    let ps = l.json("plant/summary.json");
+    assert_eq!(ps["end"], "completed", "{ps}");
+    let held = u(&ps, "/hold_steps");
+    assert!(held >= min_held, "held {held}");
+    assert_watchdog_and_peer_gone(&ps);
+    let rows = plant_rows(&l.dir.path("plant/plant.csv"));
+    let last_held = rows.iter().rposition(|r| r.1 != "ok" && r.1 != "final").unwrap();
+    let ok_after = rows[last_held..].iter().filter(|r| r.1 == "ok").count();
+    assert!(ok_after >= 100, "only {ok_after} answered periods after the outage");
+    let err = f(&ps, "/final_position_error_m");
+    assert!(err < 0.05, "final position error {err} m");
+    (held, err)
+}
+
 // ---------------------------------------------------------------------------------------------
 // tests
 
@@ -401,18 +436,7 @@ fn lockstep_over_the_bridge_equals_the_direct_loop() {
 fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
     let _s = serial();
     let l = Layout::new("cut");
-    let mut ba = l.bridge("plant-side", "bridge-a", &[]);
-    let mut bb = l.bridge("controller-side", "bridge-b", &[]);
-    // 30 s of plant time at 2x: 15 s wall, 50 ms periods
-    let mut ctl = l.controller(&["--duration", "30"]);
-    let mut plant = l.plant(&["--mode", "realtime", "--time-scale", "2", "--duration", "30"]);
-    // wait until the loop runs
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(l.dir.path("plant/plant.csv")).is_ok_and(|t| t.lines().count() > 20) {
-        assert!(t0.elapsed() < Duration::from_secs(60), "the loop did not start:\n{}\n{}", plant.log_text(), ba.log_text());
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_secs(2));
+    let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
     let mut bb2 = None;
     match &l.hosts {
         Hosts::Netns(n) => {
@@ -435,20 +459,10 @@ fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
         None => assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text()),
     }
 
-    let ps = l.json("plant/summary.json");
-    assert_eq!(ps["end"], "completed", "{ps}");
-    let held = u(&ps, "/hold_steps");
-    let late = u(&ps, "/late_torques");
     // 2.5 s of cut at 20 periods/s: at least 40 periods without torque
-    assert!(held >= 40 && late >= 40, "held {held}, late {late}");
-    assert_watchdog_and_peer_gone(&ps);
-    // the loop resumed: answered periods after the outage, and it tracks again
-    let rows = plant_rows(&l.dir.path("plant/plant.csv"));
-    let last_held = rows.iter().rposition(|r| r.1 != "ok" && r.1 != "final").unwrap();
-    let ok_after = rows[last_held..].iter().filter(|r| r.1 == "ok").count();
-    assert!(ok_after >= 100, "only {ok_after} answered periods after the outage");
-    let err = f(&ps, "/final_position_error_m");
-    assert!(err < 0.05, "final position error {err} m");
+    let (held, err) = assert_outage_then_resumed(&l, 40);
+    let ps = l.json("plant/summary.json");
+    assert!(u(&ps, "/late_torques") >= 40, "{ps}");
 
     let a = l.json("bridge-a/bridge_summary.json");
     assert!(u(&a, "/link/remote_bridge_downs") >= 1, "{a}");
@@ -473,16 +487,7 @@ fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
 fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
     let _s = serial();
     let l = Layout::new("kill");
-    let mut ba = l.bridge("plant-side", "bridge-a", &[]);
-    let mut bb = l.bridge("controller-side", "bridge-b", &[]);
-    let mut ctl = l.controller(&["--duration", "30"]);
-    let mut plant = l.plant(&["--mode", "realtime", "--time-scale", "2", "--duration", "30"]);
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(l.dir.path("plant/plant.csv")).is_ok_and(|t| t.lines().count() > 20) {
-        assert!(t0.elapsed() < Duration::from_secs(60), "the loop did not start:\n{}\n{}", plant.log_text(), ba.log_text());
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_secs(2));
+    let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
     ba.signal(libc::SIGKILL);
     let _ = ba.wait(Duration::from_secs(5));
     std::thread::sleep(Duration::from_millis(1500));
@@ -492,15 +497,7 @@ fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
     assert!(ba2.stop(Duration::from_secs(10)).success(), "{}", ba2.log_text());
     assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
 
-    let ps = l.json("plant/summary.json");
-    assert_eq!(ps["end"], "completed", "{ps}");
-    let held = u(&ps, "/hold_steps");
-    assert!(held >= 30, "held {held}");
-    assert_watchdog_and_peer_gone(&ps);
-    let rows = plant_rows(&l.dir.path("plant/plant.csv"));
-    let last_held = rows.iter().rposition(|r| r.1 != "ok" && r.1 != "final").unwrap();
-    assert!(rows[last_held..].iter().filter(|r| r.1 == "ok").count() >= 100);
-    assert!(f(&ps, "/final_position_error_m") < 0.05);
+    assert_outage_then_resumed(&l, 30);
     let cs = l.json("controller/summary.json");
     assert!(u(&cs, "/faults/plant_lost") >= 1, "the controller did not see the plant gone: {cs}");
     let b = l.json("bridge-b/bridge_summary.json");
