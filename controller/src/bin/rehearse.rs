@@ -517,6 +517,25 @@ fn main() -> ExitCode {
     }
 }
 
+/// Keeps a started process; when one could not be started, stops those already running.
+fn push_or_stop(procs: &mut Vec<Proc>, started: Result<Proc, Fail>) -> Result<(), Fail> {
+    match started {
+        Ok(p) => {
+            procs.push(p);
+            Ok(())
+        }
+        Err(e) => {
+            for p in procs.iter() {
+                supervise::signal(p, libc::SIGTERM);
+            }
+            for p in procs.iter_mut() {
+                let _ = p.child.wait();
+            }
+            Err(e)
+        }
+    }
+}
+
 /// Which `--fault` flags each process gets.
 fn fault_flags(cli: &Cli, ms: f64) -> (Vec<String>, Vec<String>) {
     let flags = |kind: &str| -> Vec<String> {
@@ -711,48 +730,21 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         let args = two_host::bridge_args(role, pfx, &loop_name, &h.endpoint, cli.bridge_lease_ms, out);
         launch(&Launch { role, instance, wrapper, program: bin, args: &args, out, service: true })
     };
-    let mut procs: Vec<Proc> = Vec::new();
-    if hosts.is_some() {
-        procs.push(spawn_bridge(PLANT_SIDE, 1, &bridge_a_dir)?);
-        match spawn_bridge(CONTROLLER_SIDE, 1, &bridge_b_dir) {
-            Ok(p) => procs.push(p),
-            Err(e) => {
-                supervise::signal(&procs[0], libc::SIGTERM);
-                let _ = procs[0].child.wait();
-                return Err(e);
-            }
-        }
-    }
     let delay = Duration::from_millis(cli.start_delay_ms);
     type Spawn<'a> = &'a dyn Fn() -> Result<Proc, Fail>;
     let (first, second): (Spawn, Spawn) = match cli.start {
         StartOrder::PlantFirst => (&spawn_plant, &spawn_ctl),
         StartOrder::ControllerFirst => (&spawn_ctl, &spawn_plant),
     };
-    let stop_all = |procs: &mut Vec<Proc>| {
-        for p in procs.iter() {
-            supervise::signal(p, libc::SIGTERM);
-        }
-        for p in procs.iter_mut() {
-            let _ = p.child.wait();
-        }
-    };
-    match first() {
-        Ok(p) => procs.push(p),
-        Err(e) => {
-            stop_all(&mut procs);
-            return Err(e);
-        }
+    let mut procs: Vec<Proc> = Vec::new();
+    if hosts.is_some() {
+        push_or_stop(&mut procs, spawn_bridge(PLANT_SIDE, 1, &bridge_a_dir))?;
+        push_or_stop(&mut procs, spawn_bridge(CONTROLLER_SIDE, 1, &bridge_b_dir))?;
     }
+    push_or_stop(&mut procs, first())?;
     std::thread::sleep(delay);
     if !shared::signals::stop_requested() {
-        match second() {
-            Ok(p) => procs.push(p),
-            Err(e) => {
-                stop_all(&mut procs);
-                return Err(e);
-            }
-        }
+        push_or_stop(&mut procs, second())?;
     }
     // crash scenarios: the restarted process writes to DIR/<role>.2; a restarted plant
     // resumes from the killed one's last logged period
