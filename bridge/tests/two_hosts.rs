@@ -56,7 +56,10 @@ fn build_peers() {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let out = Command::new(cargo)
             .current_dir(workspace_root())
-            .args(["build", "--release", "-p", "plant", "-p", "controller", "--bin", "plant", "--bin", "controller", "--bin", "rehearse"])
+            // with the bridge and its feature: the feature set of the README's test command
+            // (`--workspace --all-features`), so cargo reuses its artifacts
+            .args(["build", "--release", "-p", "plant", "-p", "controller", "-p", "bridge", "--features", "bridge/zenoh"])
+            .args(["--bin", "plant", "--bin", "controller", "--bin", "rehearse"])
             .output()
             .expect("running cargo build");
         assert!(out.status.success(), "cargo build of plant/controller failed:\n{}", String::from_utf8_lossy(&out.stderr));

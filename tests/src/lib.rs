@@ -38,11 +38,13 @@ pub fn build_once() {
     static BUILD: Once = Once::new();
     BUILD.call_once(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let out = Command::new(cargo)
-            .current_dir(workspace_root())
-            .args(["build", "--release", "-p", "controller", "-p", "plant", "--bin", "controller", "--bin", "plant", "--bin", "rehearse"])
-            .output()
-            .expect("running cargo build");
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(workspace_root()).args(["build", "--release", "-p", "controller", "-p", "plant", "--bin", "controller", "--bin", "plant", "--bin", "rehearse"]);
+        if cfg!(feature = "zenoh") {
+            // the outer build's feature set (see Cargo.toml): nothing to recompile
+            cmd.args(["-p", "bridge", "--features", "bridge/zenoh"]);
+        }
+        let out = cmd.output().expect("running cargo build");
         assert!(out.status.success(), "cargo build failed:\n{}", String::from_utf8_lossy(&out.stderr));
         for b in ["controller", "plant", "rehearse"] {
             assert!(bin(b).is_file(), "{} missing after the build", bin(b).display());
