@@ -593,8 +593,10 @@ fn rehearse(dir: &Scratch, out: &str, args: &[&str]) -> (Option<i32>, String, Op
     (status.code(), p.log_text(), read("summary.json"), read("timing.json"))
 }
 
+/// Whether namespaces can really be made here (root alone is not enough in a container
+/// without CAP_SYS_ADMIN): one pair is made and removed.
 fn netns_possible() -> bool {
-    !loopback_forced() && VethPair::unavailable().is_none()
+    !loopback_forced() && VethPair::create("lmbt").is_ok()
 }
 
 /// The paper's scenario in lockstep on two hosts: every sample crosses Zenoh, the result is the
