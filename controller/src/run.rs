@@ -8,10 +8,11 @@
 
 use std::fs;
 use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use serde::Serialize;
+use shared::background::{write_atomic, FileWriter};
 use shared::config::Config;
 use shared::checks::{check_state, Rejection, RejectionCounts};
 use shared::contract::{mono_now_ns, new_run_id, state_flags, torque_flags, verdict, StateSample, TorqueSample};
@@ -212,11 +213,6 @@ pub struct RunSummary {
     pub rt: RtReport,
 }
 
-fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    fs::write(&tmp, text)?;
-    fs::rename(&tmp, path)
-}
 
 /// Everything a run accumulates; the summary can be written from it at any time.
 struct Session<'a> {
@@ -224,6 +220,8 @@ struct Session<'a> {
     opts: &'a RunOptions,
     dir: PathBuf,
     csv: BufWriter<fs::File>,
+    /// Periodic summaries, written off this thread (a file replacement can block).
+    checkpoints: FileWriter,
     run_id: u64,
     solve_rec: LatencyRecorder,
     step_rec: LatencyRecorder,
@@ -263,11 +261,13 @@ impl<'a> Session<'a> {
         let mut csv = BufWriter::new(file);
         writeln!(csv, "{CSV_HEADER}").and_then(|_| csv.flush()).map_err(|e| format!("{}: {e}", path.display()))?;
         let capacity = config.simulation.steps() + 16;
+        let checkpoints = FileWriter::spawn("checkpoints").map_err(|e| format!("controller: starting the checkpoint writer: {e}"))?;
         Ok(Session {
             config,
             opts,
             dir,
             csv,
+            checkpoints,
             run_id: new_run_id(),
             solve_rec: LatencyRecorder::new(capacity),
             step_rec: LatencyRecorder::new(capacity),
@@ -522,11 +522,19 @@ impl<'a> Session<'a> {
         }
     }
 
-    fn write(&self, end: Option<RunEnd>) -> Result<(), String> {
+    /// A checkpoint (`end` None) goes to the writer thread; the final summary is written here,
+    /// after the writer has finished (so no late checkpoint replaces it).
+    fn write(&mut self, end: Option<RunEnd>) -> Result<(), String> {
         let summary = self.summary(end);
         let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())? + "\n";
-        write_atomic(&self.dir.join("summary.json"), &text).map_err(|e| format!("summary.json: {e}"))?;
-        if end.is_some() {
+        let path = self.dir.join("summary.json");
+        if end.is_none() {
+            return self.checkpoints.offer(path, text).map_err(|e| format!("summary.json: {e}"));
+        }
+        let flushed = self.checkpoints.finish();
+        write_atomic(&path, &text).map_err(|e| format!("summary.json: {e}"))?;
+        flushed.map_err(|e| format!("summary.json checkpoint: {e}"))?;
+        {
             fs::write(self.dir.join("solve_us.hist.txt"), self.solve_rec.histogram_text("solve_us")).map_err(|e| e.to_string())?;
             fs::write(self.dir.join("step_us.hist.txt"), self.step_rec.histogram_text("step_us")).map_err(|e| e.to_string())?;
             let mut series = String::from("step,solve_us,step_us\n");

@@ -19,7 +19,8 @@ use clap::{Parser, ValueEnum};
 use plant::log::{last_period, Checkpoint, CsvLog, RowSink, StepRow};
 use plant::model::Plant;
 use plant::run::{default_lockstep_timeout, run, End, LoopOptions, Mode, WatchdogOptions};
-use plant::summary::{write_histograms, write_summary, Labels, PlantSummary};
+use plant::summary::{summary_json, write_histograms, write_summary, Labels, PlantSummary};
+use shared::background::FileWriter;
 use plant::torque::{HoldPolicy, SafeInput};
 use shared::config::Config;
 use shared::faults::FaultArgs;
@@ -98,13 +99,16 @@ struct Cli {
     faults: FaultArgs,
 }
 
-/// The plant's row sink: `plant.csv`, plus `summary.json` rewritten at each checkpoint.
+/// The plant's row sink: `plant.csv`, plus `summary.json` rewritten at each checkpoint by a
+/// writer thread (`shared::background`: the file replacement can block for long enough to
+/// cost periods).
 struct Recorder<'a, W: Write> {
     csv: CsvLog<W>,
     out: &'a Path,
     labels: &'a Labels,
     config: &'a Config,
     steps: u64,
+    checkpoints: FileWriter,
 }
 
 impl<W: Write> RowSink for Recorder<'_, W> {
@@ -114,7 +118,8 @@ impl<W: Write> RowSink for Recorder<'_, W> {
 
     fn checkpoint(&mut self, c: &Checkpoint<'_>) -> std::io::Result<()> {
         let s = PlantSummary::checkpoint(self.labels.clone(), self.steps, self.config, c);
-        write_summary(self.out, &s).map_err(std::io::Error::other)
+        let text = summary_json(&s).map_err(std::io::Error::other)?;
+        self.checkpoints.offer(self.out.join("summary.json"), text).map_err(std::io::Error::other)
     }
 }
 
@@ -334,11 +339,16 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
         faults: cli.faults.clone(),
         allocations: shared::alloc_count::thread_allocations,
     };
-    let mut sink = Recorder { csv, out: &cli.out, labels: &labels, config: &config, steps };
-    let outcome = match run(&mut ep, &mut plant, &opts, &mut sink, &shared::signals::stop_requested) {
+    let checkpoints = FileWriter::spawn("checkpoints").map_err(|e| (1, format!("starting the checkpoint writer: {e}")))?;
+    let mut sink = Recorder { csv, out: &cli.out, labels: &labels, config: &config, steps, checkpoints };
+    let result = run(&mut ep, &mut plant, &opts, &mut sink, &shared::signals::stop_requested);
+    // the last checkpoint is on disk before the final summary replaces it
+    let flushed = sink.checkpoints.finish();
+    let outcome = match result {
         Ok(o) => o,
         Err(e) => return Err(early_exit(&plant, "failed", e, 1, rt)),
     };
+    flushed.map_err(|e| (1, format!("summary.json checkpoint: {e}")))?;
     let code: u8 = match outcome.end {
         End::Completed => 0,
         End::Interrupted => exit_code_for_signal(),

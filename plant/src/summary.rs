@@ -1,6 +1,5 @@
 //! `summary.json` and the histogram files of a plant run.
 
-use std::fs;
 use std::path::Path;
 
 use serde::Serialize;
@@ -171,16 +170,17 @@ fn final_of(plant: &Plant, config: &Config, seq: u64) -> (f64, [f64; 5], f64) {
 
 /// Writes `text` to `path` atomically (temporary file, then rename).
 pub fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = std::path::PathBuf::from(tmp);
-    fs::write(&tmp, text).and_then(|_| fs::rename(&tmp, path)).map_err(|e| format!("{}: {e}", path.display()))
+    shared::background::write_atomic(path, text).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The text of `summary.json`.
+pub fn summary_json(s: &PlantSummary) -> Result<String, String> {
+    serde_json::to_string_pretty(s).map(|t| t + "\n").map_err(|e| e.to_string())
 }
 
 /// Writes `DIR/summary.json` atomically.
 pub fn write_summary(dir: &Path, s: &PlantSummary) -> Result<(), String> {
-    let text = serde_json::to_string_pretty(s).map_err(|e| e.to_string())?;
-    write_atomic(&dir.join("summary.json"), &(text + "\n"))
+    write_atomic(&dir.join("summary.json"), &summary_json(s)?)
 }
 
 /// Writes `round_trip_us.hist.txt` and, in realtime, `wakeup_jitter_us.hist.txt` and

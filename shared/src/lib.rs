@@ -11,3 +11,4 @@ pub mod timing;
 pub mod rt;
 pub mod signals;
 pub mod netns;
+pub mod background;

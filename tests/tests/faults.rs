@@ -162,8 +162,14 @@ fn plant_crash_kill_9_the_controller_sees_it_lost_and_a_restarted_plant_resumes_
     let kinds: Vec<&str> = ctl["faults"]["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
     assert_eq!(kinds, ["new_plant_run", "plant_lost", "new_plant_run", "plant_back"], "{}", ctl["faults"]["events"]);
 
-    // the restarted plant resumed from the killed one's last logged period, exactly
+    // the killed plant left its last checkpoint (written every 50 periods by its writer
+    // thread): a whole summary, at most one checkpoint interval behind its CSV
     let p1 = plant_rows(&dir.join("plant/plant.csv"));
+    let ck = read_json(&dir.join("plant/summary.json"));
+    assert_eq!(ck["end"], "running", "{ck}");
+    let at_checkpoint = u64_at(&ck, "/periods_integrated");
+    let logged = p1.rows.len() as u64;
+    assert!(at_checkpoint % 50 == 0 && at_checkpoint <= logged && logged < at_checkpoint + 50 + 2, "checkpoint at {at_checkpoint} periods, {logged} logged");
     let p2 = plant_rows(&dir.join("plant.2/plant.csv"));
     let last = p1.rows.last().unwrap();
     let num = |csv: &Csv, r: &[String], c: &str| -> f64 { r[csv.col(c)].parse().unwrap() };

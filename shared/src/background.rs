@@ -1,0 +1,149 @@
+//! File writes off the control loop's thread.
+//!
+//! The loops rewrite `summary.json` every 50 periods so that a killed process leaves a recent
+//! one. Done on the loop thread, the atomic replace (write a temporary file, rename it over
+//! the old one) occasionally blocked for 0.1-0.6 s on this VM's ext4 (the rename of a file over
+//! an existing one starts its writeback), and the plant skipped up to 58 periods at exactly
+//! those checkpoints. [`FileWriter`] hands the text to a writer thread instead: `offer` never
+//! waits for I/O (it replaces a pending, not yet started write: the newest content wins), and
+//! `finish` waits for the last write, so the final summary, written after it, is never
+//! overwritten by a late checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+
+/// Writes `text` to `path` atomically: a temporary file next to it, then a rename.
+pub fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+#[derive(Default)]
+struct Slot {
+    pending: Option<(PathBuf, String)>,
+    closed: bool,
+    /// The first failed background write.
+    error: Option<String>,
+}
+
+#[derive(Default)]
+struct Shared {
+    slot: Mutex<Slot>,
+    wake: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, Slot> {
+        self.slot.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// A writer thread for whole-file atomic rewrites.
+pub struct FileWriter {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+    /// Offers replaced by a newer one before their write started.
+    pub superseded: u64,
+}
+
+impl FileWriter {
+    /// Starts the writer thread (named `name`).
+    pub fn spawn(name: &str) -> std::io::Result<FileWriter> {
+        let shared = Arc::new(Shared::default());
+        let s = shared.clone();
+        let thread = std::thread::Builder::new().name(name.into()).spawn(move || loop {
+            let job = {
+                let mut slot = s.lock();
+                while slot.pending.is_none() && !slot.closed {
+                    slot = s.wake.wait(slot).unwrap_or_else(|p| p.into_inner());
+                }
+                match slot.pending.take() {
+                    Some(job) => job,
+                    None => return,
+                }
+            };
+            // the I/O happens without the lock: an offer meanwhile only fills the slot
+            if let Err(e) = write_atomic(&job.0, &job.1) {
+                s.lock().error.get_or_insert_with(|| format!("{}: {e}", job.0.display()));
+            }
+        })?;
+        Ok(FileWriter { shared, thread: Some(thread), superseded: 0 })
+    }
+
+    /// Hands `text` for `path` to the writer thread; never waits for I/O. `Err` when an
+    /// earlier background write failed (the caller treats it as a failed write) or after
+    /// [`finish`](Self::finish).
+    pub fn offer(&mut self, path: PathBuf, text: String) -> Result<(), String> {
+        let mut slot = self.shared.lock();
+        if let Some(e) = &slot.error {
+            return Err(e.clone());
+        }
+        if slot.closed {
+            return Err("the file writer is finished".into());
+        }
+        if slot.pending.replace((path, text)).is_some() {
+            self.superseded += 1;
+        }
+        drop(slot);
+        self.shared.wake.notify_one();
+        Ok(())
+    }
+
+    /// Writes what is pending, stops the thread; `Err` with the first failure.
+    pub fn finish(&mut self) -> Result<(), String> {
+        self.shared.lock().closed = true;
+        self.shared.wake.notify_one();
+        if let Some(t) = self.thread.take() {
+            t.join().map_err(|_| "the file writer thread panicked".to_string())?;
+        }
+        self.shared.lock().error.clone().map_or(Ok(()), Err)
+    }
+}
+
+impl Drop for FileWriter {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("fw-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn the_newest_offer_is_on_disk_after_finish() {
+        let d = scratch("last");
+        let p = d.join("summary.json");
+        let mut w = FileWriter::spawn("test-writer").unwrap();
+        for i in 0..1000 {
+            w.offer(p.clone(), format!("{{\"i\": {i}}}\n")).unwrap();
+        }
+        w.finish().unwrap();
+        // whole files only, and the newest content wins even when older ones were skipped
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "{\"i\": 999}\n");
+        assert!(!d.join("summary.json.tmp").exists());
+        // after finish, an offer is refused rather than lost silently
+        assert!(w.offer(p.clone(), "x".into()).is_err());
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_failed_write_is_reported() {
+        let d = scratch("fail");
+        let mut w = FileWriter::spawn("test-writer").unwrap();
+        w.offer(d.join("no-such-dir").join("summary.json"), "{}".into()).unwrap();
+        let e = w.finish().unwrap_err();
+        assert!(e.contains("no-such-dir"), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+}
