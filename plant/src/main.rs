@@ -339,7 +339,10 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
         faults: cli.faults.clone(),
         allocations: shared::alloc_count::thread_allocations,
     };
-    let checkpoints = FileWriter::spawn("checkpoints").map_err(|e| (1, format!("starting the checkpoint writer: {e}")))?;
+    let checkpoints = match FileWriter::spawn("checkpoints") {
+        Ok(w) => w,
+        Err(e) => return Err(early_exit(&plant, "failed", format!("starting the checkpoint writer: {e}"), 1, rt)),
+    };
     let mut sink = Recorder { csv, out: &cli.out, labels: &labels, config: &config, steps, checkpoints };
     let result = run(&mut ep, &mut plant, &opts, &mut sink, &shared::signals::stop_requested);
     // the last checkpoint is on disk before the final summary replaces it
@@ -348,7 +351,10 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
         Ok(o) => o,
         Err(e) => return Err(early_exit(&plant, "failed", e, 1, rt)),
     };
-    flushed.map_err(|e| (1, format!("summary.json checkpoint: {e}")))?;
+    if let Err(e) = flushed {
+        // as a failed checkpoint during the run: the run failed, its summary says why
+        return Err(early_exit(&plant, "failed", format!("summary.json checkpoint: {e}"), 1, rt));
+    }
     let code: u8 = match outcome.end {
         End::Completed => 0,
         End::Interrupted => exit_code_for_signal(),
