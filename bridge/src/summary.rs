@@ -99,7 +99,6 @@ pub struct BridgeSummary {
 pub fn write(dir: &Path, s: &BridgeSummary) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let path = dir.join("bridge_summary.json");
-    let tmp = dir.join("bridge_summary.json.tmp");
     let text = serde_json::to_string_pretty(s).map_err(|e| e.to_string())? + "\n";
-    std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, &path)).map_err(|e| format!("{}: {e}", path.display()))
+    shared::background::write_atomic(&path, &text).map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -534,15 +534,13 @@ impl<'a> Session<'a> {
         let flushed = self.checkpoints.finish();
         write_atomic(&path, &text).map_err(|e| format!("summary.json: {e}"))?;
         flushed.map_err(|e| format!("summary.json checkpoint: {e}"))?;
-        {
-            fs::write(self.dir.join("solve_us.hist.txt"), self.solve_rec.histogram_text("solve_us")).map_err(|e| e.to_string())?;
-            fs::write(self.dir.join("step_us.hist.txt"), self.step_rec.histogram_text("step_us")).map_err(|e| e.to_string())?;
-            let mut series = String::from("step,solve_us,step_us\n");
-            for (k, (a, b)) in self.solve_rec.series_ns().iter().zip(self.step_rec.series_ns()).enumerate() {
-                series.push_str(&format!("{k},{:.3},{:.3}\n", *a as f64 / 1e3, *b as f64 / 1e3));
-            }
-            fs::write(self.dir.join("series.csv"), series).map_err(|e| e.to_string())?;
+        fs::write(self.dir.join("solve_us.hist.txt"), self.solve_rec.histogram_text("solve_us")).map_err(|e| e.to_string())?;
+        fs::write(self.dir.join("step_us.hist.txt"), self.step_rec.histogram_text("step_us")).map_err(|e| e.to_string())?;
+        let mut series = String::from("step,solve_us,step_us\n");
+        for (k, (a, b)) in self.solve_rec.series_ns().iter().zip(self.step_rec.series_ns()).enumerate() {
+            series.push_str(&format!("{k},{:.3},{:.3}\n", *a as f64 / 1e3, *b as f64 / 1e3));
         }
+        fs::write(self.dir.join("series.csv"), series).map_err(|e| e.to_string())?;
         Ok(())
     }
 }

@@ -356,10 +356,7 @@ fn default_prefix() -> String {
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    fs::write(&tmp, text).and_then(|_| fs::rename(&tmp, path)).map_err(|e| format!("{}: {e}", path.display()))
+    shared::background::write_atomic(path, text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn exit_code_of(s: Option<ExitStatus>) -> Value {
