@@ -363,14 +363,16 @@ fn running_realtime_loop(l: &Layout) -> (Proc, Proc, Proc, Proc) {
     (ba, bb, ctl, plant)
 }
 
-/// After an outage: the plant completed, held at least `min_held` periods, its watchdog
-/// tripped and it saw its controller gone; then the loop resumed (100 answered periods after
-/// the last unanswered one) and tracks again. Returns (held, final error).
+/// After an outage: the plant completed, held at least `min_held` periods (periods skipped by
+/// a stalled wake-up count: they are integrated under hold too), its watchdog tripped and it
+/// saw its controller gone; then the loop resumed (100 answered periods after the last
+/// unanswered one) and tracks again. Returns (held, final error).
 fn assert_outage_then_resumed(l: &Layout, min_held: u64) -> (u64, f64) {
     let ps = l.json("plant/summary.json");
     assert_eq!(ps["end"], "completed", "{ps}");
     let held = u(&ps, "/hold_steps");
-    assert!(held >= min_held, "held {held}");
+    let skipped = u(&ps, "/skipped_periods");
+    assert!(held + skipped >= min_held, "held {held} + skipped {skipped} periods, expected at least {min_held}");
     assert_watchdog_and_peer_gone(&ps);
     let rows = plant_rows(&l.dir.path("plant/plant.csv"));
     let last_held = rows.iter().rposition(|r| r.1 != "ok" && r.1 != "final").unwrap();
@@ -488,19 +490,28 @@ fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
 /// loop.
 #[test]
 fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
+    // soon enough that the restarted bridge's cleanup of the killed one races the plant's scan
+    const RESTART_AFTER_MS: u64 = 500;
     let _s = serial();
     let l = Layout::new("kill");
     let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
     ba.signal(libc::SIGKILL);
     let _ = ba.wait(Duration::from_secs(5));
-    std::thread::sleep(Duration::from_millis(1500));
+    std::thread::sleep(Duration::from_millis(RESTART_AFTER_MS));
     let mut ba2 = l.bridge("plant-side", "bridge-a2", &[]);
     assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
     assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
     assert!(ba2.stop(Duration::from_secs(10)).success(), "{}", ba2.log_text());
     assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
 
-    assert_outage_then_resumed(&l, 30);
+    // 50 ms periods: the plant holds at least until the restart
+    let (held, err) = assert_outage_then_resumed(&l, RESTART_AFTER_MS / 50);
+    let ps = l.json("plant/summary.json");
+    eprintln!(
+        "bridge kill: held {held} periods, skipped {}, controller found gone {:.0} ms after the last torque, final error {err:.2e} m",
+        u(&ps, "/skipped_periods"),
+        f(&ps, "/faults/max_peer_gone_ms")
+    );
     let cs = l.json("controller/summary.json");
     assert!(u(&cs, "/faults/plant_lost") >= 1, "the controller did not see the plant gone: {cs}");
     let b = l.json("bridge-b/bridge_summary.json");
@@ -657,7 +668,7 @@ fn assert_tripped_and_resumed(s: &Value, what: &str) {
 }
 
 /// `--fault link-cut` (veth down 1.5 s) and `--fault bridge-crash` (SIGKILL of the plant-side
-/// bridge, restarted after 1.5 s) in realtime at 2x: each trips the plant's watchdog like a
+/// bridge, restarted after 0.5 s) in realtime at 2x: each trips the plant's watchdog like a
 /// dead controller and the loop resumes. Without namespaces, link-cut is refused (exit 2).
 #[test]
 fn rehearse_on_two_hosts_a_cut_link_or_a_killed_bridge_trips_the_watchdog_and_the_loop_resumes() {
@@ -687,11 +698,10 @@ fn rehearse_on_two_hosts_a_cut_link_or_a_killed_bridge_trips_the_watchdog_and_th
         assert_eq!(code, Some(2), "{log}");
         assert!(log.contains("--fault link-cut") && log.contains("veth"), "{log}");
     }
-    // restarted after 1.5 s, once the plant has found the killed bridge dead: a restart during
-    // the plant's dead-node scan can hold its loop for the other process's clean-up (measured
-    // once: 1.4 s), a known limitation of the scan running on the loop thread (README, *Faults*)
+    // restarted after the default 500 ms: the restarted bridge's clean-up of the killed one
+    // races the plant's dead-node scan, which runs off the plant's loop thread
     let mut args = common.to_vec();
-    args.extend(["--two-host", "auto", "--fault", "bridge-crash", "--fault-ms", "1500"]);
+    args.extend(["--two-host", "auto", "--fault", "bridge-crash"]);
     let (code, log, s, _) = rehearse(&dir, "crash", &args);
     assert_eq!(code, Some(0), "{log}");
     let s = s.unwrap();

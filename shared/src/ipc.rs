@@ -43,15 +43,19 @@
 //! get zero slack anyway), versus 3-10 ms for `Listener::timed_wait` and 0.6-1 ms for the
 //! WaitSet.
 //!
-//! A killed peer is not announced by anything: on a wait timeout (and in the presence queries)
-//! the endpoint runs iceoryx2's dead-node cleanup for the service, after which the dead peer's
-//! ports disappear from the service counts and the wait reports [`WaitResult::PeerGone`].
-//! A scan that finds nobody dead costs about 0.14 ms (p99 ~3 ms on the loaded VM); the scan
-//! that actually removes a dead peer's resources took 5-20 ms. Detection of a `kill -9`ed
-//! peer is therefore bounded by: wait timeout + [`IpcConfig::liveness_check_interval`] (scan
-//! rate limit) + cleanup time. A peer that exits normally is reported at once (its notifier's
-//! "left" event). Dead peers are also cleaned when an endpoint is created, so a restart after
-//! `kill -9` needs no manual deletion.
+//! A killed peer is not announced by anything: on a wait timeout the endpoint asks its scanner
+//! thread for iceoryx2's dead-node cleanup (at most once per
+//! [`IpcConfig::liveness_check_interval`]); once the dead peer is removed its ports disappear
+//! from the service counts, and the cleanup's dead-notifier event wakes a wait in progress,
+//! which then reports [`WaitResult::PeerGone`] (otherwise the next timeout does). The scan runs
+//! off the caller's thread because removing a dead node is not cheap: 5-20 ms here on a quiet
+//! machine, 350-460 ms measured on a loaded CI machine, where a scan on the loop thread made the
+//! realtime plant skip periods. A scan that finds nobody dead costs about 0.14 ms. Detection of
+//! a `kill -9`ed peer is therefore bounded by: wait timeout + liveness interval + cleanup time
+//! (+ one wait). The presence queries (`*_present`, `wait_for_*`) scan on the caller's thread.
+//! A peer that exits normally is reported at once (its notifier's "left" event). Dead peers are
+//! also cleaned when an endpoint is created, so a restart after `kill -9` needs no manual
+//! deletion.
 //!
 //! # Hot path
 //!
@@ -59,8 +63,9 @@
 //! (loan_uninit / write_payload / send / notify) makes exactly one: iceoryx2 0.10's
 //! `Publisher::loan_uninit` puts the loan's bookkeeping in an `Rc` (about 50 bytes, freed again
 //! by `send`); no public iceoryx2 API avoids it. Both facts are asserted by a test with a
-//! counting allocator. The timeout path (dead-node scan: about a thousand allocations) and
-//! everything at connection changes allocate.
+//! counting allocator. A wait timeout allocates nothing on the caller's thread (the scan, about a
+//! thousand allocations, runs on the scanner thread); presence queries and everything at
+//! connection changes allocate.
 //!
 //! # Process-wide effects (read before writing `main`)
 //!
@@ -79,7 +84,9 @@
 
 use core::fmt;
 use core::fmt::Debug;
-use std::sync::Once;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Once};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 use iceoryx2::config::Config;
@@ -142,9 +149,10 @@ pub struct IpcConfig {
     pub prefix: String,
     /// How waits block.
     pub wait: WaitMode,
-    /// Minimum time between two dead-node scans done on wait timeouts (default 100 ms), so a
-    /// run of deadline misses does not pay a scan each. `ZERO` scans on every timeout.
-    /// Presence queries (`*_present`, `wait_for_*`) always scan.
+    /// Minimum time between two dead-node scans requested by wait timeouts (default 100 ms;
+    /// they run on the endpoint's scanner thread), so a run of deadline misses does not start a
+    /// scan each. `ZERO` requests one on every timeout. Presence queries (`*_present`,
+    /// `wait_for_*`) always scan, on the caller's thread.
     pub liveness_check_interval: Duration,
 }
 
@@ -410,8 +418,106 @@ struct Link<Out: Payload, In: Payload> {
     role: Role,
     wait: WaitMode,
     liveness_interval_ns: u64,
-    last_scan_ns: Option<u64>,
+    /// When the last background scan was requested (rate limit of the wait path).
+    last_scan_request_ns: Option<u64>,
+    /// Runs the wait path's dead-node scans off the caller's thread.
+    scanner: Scanner,
     stats: LinkStats,
+}
+
+/// Runs iceoryx2's dead-node cleanup for the endpoint on a helper thread, so that a wait
+/// timeout never blocks the caller's loop on it.
+///
+/// Why: removing a dead node is not cheap. iceoryx2 0.10 removes it from every service it was
+/// registered with and, per event service, creates a node and a notifier to emit the
+/// dead-notifier event: 5-20 ms on a quiet machine, but measured 350-460 ms (the plant's loop
+/// skipped 7 periods of 50 ms) on a loaded CI machine, and longer while a restarting peer cleans
+/// up the same node. On the helper thread the loop keeps its periods (each answerless period is
+/// counted and held as usual); it learns of the dead peer from the dead-notifier event the
+/// cleanup emits (which wakes its wait) or from the service counts at its next timeout.
+struct Scanner {
+    shared: Arc<ScanShared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+#[derive(Default)]
+struct ScanShared {
+    requested: AtomicBool,
+    stop: AtomicBool,
+    scans: AtomicU64,
+    cleaned: AtomicU64,
+}
+
+/// Longest sleep of an idle scanner thread (it is woken at once by a request or by drop).
+const SCANNER_IDLE: Duration = Duration::from_millis(500);
+
+/// Removes the stale resources of every dead node of the iceoryx2 domain `config` (one run
+/// prefix: only our plant, controller and bridge endpoints live there). Returns how many were
+/// removed; nodes another thread or process is cleaning up right now are skipped.
+fn cleanup_dead_nodes(config: &Config) -> u64 {
+    let mut cleaned = 0;
+    // A listing error only means this scan found nothing; the next one retries.
+    let _ = Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+impl Scanner {
+    fn spawn(config: Config, role: &str) -> Result<Self, IpcError> {
+        let shared = Arc::new(ScanShared::default());
+        let s = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name(format!("{role}-liveness"))
+            .spawn(move || {
+                while !s.stop.load(Ordering::Acquire) {
+                    if s.requested.swap(false, Ordering::AcqRel) {
+                        let n = cleanup_dead_nodes(&config);
+                        s.cleaned.fetch_add(n, Ordering::Relaxed);
+                        s.scans.fetch_add(1, Ordering::Release);
+                    } else {
+                        std::thread::park_timeout(SCANNER_IDLE);
+                    }
+                }
+            })
+            .map_err(|e| setup_err("spawn the liveness scan thread", role, e))?;
+        Ok(Scanner {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Asks for one scan soon; never blocks (no allocation either).
+    fn request(&self) {
+        self.shared.requested.store(true, Ordering::Release);
+        if let Some(t) = &self.thread {
+            t.thread().unpark();
+        }
+    }
+
+    /// (scans completed, dead nodes removed) so far.
+    fn counts(&self) -> (u64, u64) {
+        (
+            self.shared.scans.load(Ordering::Acquire),
+            self.shared.cleaned.load(Ordering::Relaxed),
+        )
+    }
+}
+
+impl Drop for Scanner {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            t.thread().unpark();
+            // waits for a scan in progress (its cleaner lock is released properly)
+            let _ = t.join();
+        }
+    }
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcError> {
@@ -551,6 +657,7 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
         init_iceoryx2_logging();
         let names = cfg.names()?;
         let config = cfg.iceoryx2_config()?;
+        let scanner = Scanner::spawn(config.clone(), role.name)?;
         let node_name = format!("labmate-{}", role.name);
         let node = NodeBuilder::new()
             .name(
@@ -610,7 +717,8 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             wait: cfg.wait,
             liveness_interval_ns: cfg.liveness_check_interval.as_nanos().min(u64::MAX as u128)
                 as u64,
-            last_scan_ns: None,
+            last_scan_request_ns: None,
+            scanner,
             stats: LinkStats::default(),
         })
     }
@@ -706,26 +814,37 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             && self.out_service.dynamic_config().number_of_subscribers() >= 1
     }
 
-    /// Dead-node scan of our services, then the counts.
+    /// Dead-node scan of our services on the caller's thread, then the counts (presence
+    /// queries, which may block).
     fn peer_present_scan(&mut self) -> bool {
         let state = self.in_service.try_cleanup_dead_nodes();
         self.stats.liveness_scans += 1;
         self.stats.dead_nodes_cleaned += state.cleanups;
-        self.last_scan_ns = Some(mono_now_ns());
         self.peer_counted()
     }
 
-    /// Like [`Self::peer_present_scan`] but at most once per `liveness_interval`.
-    fn peer_present_rate_limited(&mut self) -> bool {
-        let due = match self.last_scan_ns {
+    /// The counts now, after asking the scanner thread for a dead-node scan (at most once per
+    /// `liveness_interval`); never blocks on the scan itself (see [`Scanner`]).
+    fn peer_present_background(&mut self) -> bool {
+        let now = mono_now_ns();
+        let due = match self.last_scan_request_ns {
             None => true,
-            Some(t) => mono_now_ns().saturating_sub(t) >= self.liveness_interval_ns,
+            Some(t) => now.saturating_sub(t) >= self.liveness_interval_ns,
         };
         if due {
-            self.peer_present_scan()
-        } else {
-            self.peer_counted()
+            self.last_scan_request_ns = Some(now);
+            self.scanner.request();
         }
+        self.peer_counted()
+    }
+
+    /// Counters, including the scanner thread's.
+    fn stats(&self) -> LinkStats {
+        let (scans, cleaned) = self.scanner.counts();
+        let mut s = self.stats;
+        s.liveness_scans += scans;
+        s.dead_nodes_cleaned += cleaned;
+        s
     }
 
     fn wait(&mut self, timeout: Duration) -> Result<WaitResult<In>, IpcError> {
@@ -767,7 +886,7 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
                 Poll::Interrupted => return Ok(WaitResult::Interrupted),
             }
         }
-        if self.peer_present_rate_limited() {
+        if self.peer_present_background() {
             self.stats.timeouts += 1;
             Ok(WaitResult::Timeout)
         } else {
@@ -801,7 +920,7 @@ macro_rules! endpoint_common {
     () => {
         /// Counters since creation.
         pub fn stats(&self) -> LinkStats {
-            self.link.stats
+            self.link.stats()
         }
 
         /// The service names in use.
@@ -1144,7 +1263,7 @@ mod tests {
             let took = t0.elapsed();
             assert_eq!(r, WaitResult::Timeout);
             assert!(took >= Duration::from_millis(timeout_ms), "{took:?}");
-            // generous: the test machine is shared; the scan on timeout is included
+            // generous: the test machine is shared
             assert!(took < Duration::from_millis(timeout_ms + 200), "{took:?}");
         }
         assert_eq!(ctl.stats().timeouts, 3);
@@ -1428,6 +1547,69 @@ mod tests {
             }
             assert_eq!(s.seq, k);
         }
+    }
+
+    /// The child half of the test below, run in a process of its own (this test binary
+    /// re-executed): holds a controller endpoint on the prefix it is given until it is killed.
+    #[test]
+    fn child_holds_a_controller_until_killed() {
+        let Ok(prefix) = std::env::var("LABMATE_IPC_TEST_CHILD_PREFIX") else {
+            return; // only meaningful as the child
+        };
+        let _ctl = ControllerEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+        println!("child ready");
+        use std::io::Write;
+        std::io::stdout().flush().unwrap();
+        std::thread::sleep(Duration::from_secs(60));
+    }
+
+    /// A SIGKILLed controller is found dead by the scanner thread: the plant's wait timeouts
+    /// allocate nothing on its own thread (the scan, which does, runs elsewhere) and a later
+    /// wait reports PeerGone, with the dead node removed by that scan.
+    #[test]
+    fn a_killed_peer_is_found_by_the_scanner_thread_not_the_waiting_one() {
+        use std::io::BufRead;
+        let dom = domain("killed");
+        let mut cfg = dom.0.clone();
+        cfg.liveness_check_interval = Duration::ZERO;
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "ipc::tests::child_holds_a_controller_until_killed", "--nocapture", "--test-threads", "1"])
+            .env("LABMATE_IPC_TEST_CHILD_PREFIX", &cfg.prefix)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        assert!(lines.any(|l| l.unwrap().contains("child ready")), "the child did not start");
+        let mut plant = PlantEndpoint::new(&cfg).unwrap();
+        assert!(plant.wait_for_controller(LONG).unwrap());
+        let run = new_run_id();
+        plant.publish_state(&state(run, 0)).unwrap();
+        // warm up the timeout path while the controller is alive (it never answers)
+        assert_eq!(plant.wait_torque(Duration::from_millis(5)).unwrap(), WaitResult::Timeout);
+        let cleaned_before = plant.stats().dead_nodes_cleaned;
+        unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+        child.wait().unwrap();
+
+        let t0 = Instant::now();
+        let (mut timeouts, mut allocs) = (0u64, 0u64);
+        loop {
+            let a0 = alloc_count::this_thread();
+            let r = plant.wait_torque(Duration::from_millis(20)).unwrap();
+            allocs += alloc_count::this_thread() - a0;
+            match r {
+                WaitResult::Timeout => timeouts += 1,
+                WaitResult::PeerGone => break,
+                other => panic!("unexpected {other:?}"),
+            }
+            assert!(t0.elapsed() < Duration::from_secs(20), "the killed controller was never found dead");
+        }
+        assert_eq!(allocs, 0, "the waits before PeerGone ({timeouts} timeouts) allocated on the plant's thread");
+        // the cleanup's dead-notifier event can wake the wait before the scanner counted it
+        while plant.stats().dead_nodes_cleaned == cleaned_before {
+            assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", plant.stats());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(!plant.controller_present());
     }
 
     #[test]
