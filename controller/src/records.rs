@@ -3,8 +3,10 @@
 //! The CSV header is part of the interface (`controller offline` and `rehearse` write the same
 //! columns); more columns may follow the required ones.
 
+use std::collections::VecDeque;
 use std::io::{self, Write};
 
+use hdrhistogram::Histogram;
 use serde::Serialize;
 use shared::model::{Input, State};
 
@@ -208,6 +210,155 @@ impl TrackingSummary {
     }
 }
 
+/// Plant time over which `max_position_error_last_5s_m` is taken (s).
+const LAST_WINDOW_S: f64 = 5.0;
+
+/// The [`TrackingSummary`] built one step at a time in bounded memory, for a process that runs
+/// as long as its plant does (the controller): [`Self::push`] is O(1) and allocation-free, and
+/// [`Self::summary`] costs the same at step 10 as at step 10 million. Keeping every record and
+/// calling [`TrackingSummary::from_records`] at each checkpoint instead grows without bound
+/// (about 250 bytes a step, 216 MB a day at 10 Hz) and sorts all solve times on the control
+/// thread every checkpoint.
+///
+/// Same figures as `from_records` over the same records when plant time increases (a plant
+/// run restarted from t = 0 starts a new "last 5 s" window), except the percentiles, which come
+/// from histograms: exact for iteration counts and gain ages, solve times within 0.1 %
+/// (3 significant digits; the maximum is exact).
+pub struct TrackingAccumulator {
+    counts: StatusCounts,
+    fallback: usize,
+    none: usize,
+    clamped: usize,
+    max_u: f64,
+    steps: usize,
+    first: Option<(Option<f64>, SolveStatus)>,
+    last: Option<(f64, f64)>,
+    /// Start of the current run of steps below the settling threshold.
+    settled_since: Option<f64>,
+    /// (t, error) of the window's steps with no later step at least as large: the front is
+    /// the window's maximum.
+    window: VecDeque<(f64, f64)>,
+    solve_ns: Histogram<u64>,
+    max_solve_ns: u64,
+    iterations: Histogram<u64>,
+    max_iterations: u64,
+    ages: Histogram<u64>,
+    max_age: u64,
+}
+
+fn bounded_histogram(high: u64) -> Histogram<u64> {
+    Histogram::new_with_bounds(1, high, 3).expect("static histogram bounds are valid")
+}
+
+impl TrackingAccumulator {
+    /// `period_s` sizes the last-5-s window so that pushing never allocates.
+    pub fn new(period_s: f64) -> TrackingAccumulator {
+        let window = if period_s > 0.0 { (LAST_WINDOW_S / period_s).ceil() as usize + 8 } else { 64 };
+        TrackingAccumulator {
+            counts: StatusCounts::default(),
+            fallback: 0,
+            none: 0,
+            clamped: 0,
+            max_u: 0.0,
+            steps: 0,
+            first: None,
+            last: None,
+            settled_since: None,
+            window: VecDeque::with_capacity(window.min(1 << 20)),
+            // up to 1000 s, 10^6 iterations, 10^9 steps; larger values saturate
+            solve_ns: bounded_histogram(1_000_000_000_000),
+            max_solve_ns: 0,
+            iterations: bounded_histogram(1_000_000),
+            max_iterations: 0,
+            ages: bounded_histogram(1_000_000_000),
+            max_age: 0,
+        }
+    }
+
+    /// Adds one step.
+    pub fn push(&mut self, r: &StepRecord) {
+        let o = &r.output;
+        self.counts.add(o.status);
+        match o.gain_source {
+            GainSource::Fallback => self.fallback += 1,
+            GainSource::None => self.none += 1,
+            GainSource::Fresh => {}
+        }
+        self.clamped += usize::from(o.input_clamped);
+        self.max_u = self.max_u.max(o.u.norm());
+        self.steps += 1;
+        self.first.get_or_insert((o.gamma, o.status));
+        let err = r.position_error();
+        if self.last.is_some_and(|(t, _)| r.t < t) {
+            self.window.clear();
+        }
+        self.last = Some((r.t, err));
+        if err < SETTLE_THRESHOLD_M {
+            self.settled_since.get_or_insert(r.t);
+        } else {
+            self.settled_since = None;
+        }
+        while self.window.back().is_some_and(|&(_, e)| e <= err) {
+            self.window.pop_back();
+        }
+        self.window.push_back((r.t, err));
+        while self.window.front().is_some_and(|&(t, _)| t < r.t - LAST_WINDOW_S + 1e-9) {
+            self.window.pop_front();
+        }
+        let ns = o.solve_time.as_nanos().min(u64::MAX as u128) as u64;
+        self.solve_ns.saturating_record(ns);
+        self.max_solve_ns = self.max_solve_ns.max(ns);
+        self.iterations.saturating_record(u64::from(o.iterations));
+        self.max_iterations = self.max_iterations.max(u64::from(o.iterations));
+        self.ages.saturating_record(r.gain_age_steps);
+        self.max_age = self.max_age.max(r.gain_age_steps);
+    }
+
+    /// Steps pushed so far.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The summary of the steps so far (see [`TrackingSummary::from_records`] for the fields).
+    pub fn summary(&self, labels: RunLabels<'_>, last_state_error_m: Option<f64>) -> TrackingSummary {
+        let pct = |h: &Histogram<u64>, max: u64, scale: f64| {
+            if h.is_empty() {
+                Percentiles { p50: 0.0, p99: 0.0, max: 0.0 }
+            } else {
+                Percentiles {
+                    p50: h.value_at_quantile(0.50) as f64 * scale,
+                    p99: h.value_at_quantile(0.99) as f64 * scale,
+                    max: max as f64 * scale,
+                }
+            }
+        };
+        TrackingSummary {
+            law: labels.law.into(),
+            formulation: labels.formulation.into(),
+            vertices: labels.vertices.into(),
+            solver: labels.solver.into(),
+            reference: labels.reference.into(),
+            mass_scale: labels.mass_scale,
+            inertia_scale: labels.inertia_scale,
+            gamma0: self.first.and_then(|(g, _)| g),
+            status0: self.first.map_or("none".into(), |(_, s)| s.name().into()),
+            infeasibility_reason: labels.infeasibility_reason,
+            final_position_error_m: last_state_error_m.unwrap_or_else(|| self.last.map_or(f64::NAN, |(_, e)| e)),
+            max_position_error_last_5s_m: self.window.front().map_or(0.0, |&(_, e)| e),
+            max_input_norm: self.max_u,
+            settle_time_s: self.settled_since,
+            steps: self.steps,
+            fallback_steps: self.fallback,
+            no_gain_steps: self.none,
+            clamped_steps: self.clamped,
+            status_counts: self.counts,
+            solve_time_ms: pct(&self.solve_ns, self.max_solve_ns, 1e-6),
+            iterations: pct(&self.iterations, self.max_iterations, 1.0),
+            gain_age_steps: pct(&self.ages, self.max_age, 1.0),
+        }
+    }
+}
+
 /// ||u|| of an input.
 pub fn input_norm(u: &Input) -> f64 {
     u.norm()
@@ -253,6 +404,85 @@ mod tests {
         let labels = RunLabels { law: "l", formulation: "f", vertices: "v", solver: "s", reference: "r", mass_scale: 1.0, inertia_scale: 1.0, infeasibility_reason: None };
         let never = TrackingSummary::from_records(labels, &recs[..3], None);
         assert_eq!(never.settle_time_s, None);
+    }
+
+    fn labels() -> RunLabels<'static> {
+        RunLabels { law: "l", formulation: "f", vertices: "v", solver: "s", reference: "r", mass_scale: 1.0, inertia_scale: 1.0, infeasibility_reason: None }
+    }
+
+    /// A varied run: errors that rise and fall (settling late), solve times over four decades,
+    /// every status and gain source, clamped steps, growing gain ages.
+    fn varied_run(n: usize, period: f64) -> Vec<StepRecord> {
+        let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let statuses = [SolveStatus::Solved, SolveStatus::Infeasible, SolveStatus::BudgetExceeded, SolveStatus::SolverFailure, SolveStatus::VerificationFailed];
+        let sources = [GainSource::Fresh, GainSource::Fallback, GainSource::None];
+        (0..n)
+            .map(|k| {
+                let t = k as f64 * period;
+                let decay = (-(k as f64) / (n as f64 / 4.0)).exp();
+                let mut r = record(t, decay * (0.2 + (next() % 1000) as f64 / 1000.0));
+                r.output.status = statuses[(next() % 17 % 5) as usize];
+                r.output.gain_source = sources[(next() % 3) as usize];
+                r.output.solve_time = Duration::from_nanos(1_000 + next() % 90_000_000);
+                r.output.iterations = (next() % 60) as u32;
+                r.output.input_clamped = next() % 7 == 0;
+                r.output.u = Input::new((next() % 500) as f64 / 100.0, -((next() % 300) as f64) / 100.0);
+                r.output.gamma = (k % 11 != 0).then_some(100.0 + k as f64);
+                r.gain_age_steps = k as u64 % 23;
+                r
+            })
+            .collect()
+    }
+
+    fn accumulate(records: &[StepRecord], period: f64) -> TrackingAccumulator {
+        let mut acc = TrackingAccumulator::new(period);
+        for r in records {
+            acc.push(r);
+        }
+        acc
+    }
+
+    #[test]
+    fn the_running_summary_equals_the_one_from_all_records() {
+        for (n, period) in [(1, 0.1), (7, 0.1), (60, 0.1), (2000, 0.1), (3000, 0.01)] {
+            let recs = varied_run(n, period);
+            let acc = accumulate(&recs, period);
+            for last in [None, Some(0.125)] {
+                let exact = TrackingSummary::from_records(labels(), &recs, last);
+                let mut running = acc.summary(labels(), last);
+                // histogram percentiles: 3 significant digits
+                for (a, b) in [(running.solve_time_ms.p50, exact.solve_time_ms.p50), (running.solve_time_ms.p99, exact.solve_time_ms.p99)] {
+                    assert!((a - b).abs() <= 1e-3 * b, "n {n}: solve time percentile {a} vs {b}");
+                }
+                running.solve_time_ms.p50 = exact.solve_time_ms.p50;
+                running.solve_time_ms.p99 = exact.solve_time_ms.p99;
+                assert_eq!(running, exact, "n {n}, period {period}");
+            }
+        }
+        // the settling and window figures are not trivially zero or full-run in that data
+        let recs = varied_run(2000, 0.1);
+        let s = TrackingSummary::from_records(labels(), &recs, None);
+        assert!(s.settle_time_s.is_some_and(|t| t > 10.0 && t < 199.0), "{:?}", s.settle_time_s);
+        let run_max = recs.iter().map(StepRecord::position_error).fold(0.0, f64::max);
+        assert!(s.max_position_error_last_5s_m > 0.0 && s.max_position_error_last_5s_m < run_max / 10.0);
+    }
+
+    #[test]
+    fn the_running_summary_starts_a_new_window_when_plant_time_restarts() {
+        // a plant run started from t = 0 after 100 s: the last 5 s are the new run's
+        let mut recs = varied_run(1000, 0.1);
+        let restarted: Vec<StepRecord> = (0..30).map(|k| record(k as f64 * 0.1, 0.001 * k as f64)).collect();
+        recs.extend(restarted.iter().copied());
+        let running = accumulate(&recs, 0.1).summary(labels(), None);
+        let window = TrackingSummary::from_records(labels(), &restarted, None).max_position_error_last_5s_m;
+        assert_eq!(running.max_position_error_last_5s_m, window);
+        assert_eq!(running.steps, 1030);
     }
 
     #[test]

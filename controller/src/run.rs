@@ -25,7 +25,7 @@ use shared::timing::{LatencyRecorder, LatencyStats};
 
 use crate::law::{ControlLaw, ControlOutput, GainSource};
 use crate::offline::LawChoice;
-use crate::records::{write_row, RunLabels, StepRecord, TrackingSummary, CSV_HEADER};
+use crate::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 use crate::solver::SolveStatus;
 
 pub struct RunOptions {
@@ -226,7 +226,8 @@ struct Session<'a> {
     solve_rec: LatencyRecorder,
     step_rec: LatencyRecorder,
     monitor: DeadlineMonitor,
-    records: Vec<StepRecord>,
+    /// Tracking figures so far, in bounded memory (the rows themselves are in trajectory.csv).
+    tracking: TrackingAccumulator,
     law: Option<Box<dyn ControlLaw>>,
     budget: Option<Duration>,
     mode: &'static str,
@@ -272,7 +273,7 @@ impl<'a> Session<'a> {
             solve_rec: LatencyRecorder::new(capacity),
             step_rec: LatencyRecorder::new(capacity),
             monitor: DeadlineMonitor::default(),
-            records: Vec::with_capacity(capacity),
+            tracking: TrackingAccumulator::new(config.simulation.period_s),
             law: None,
             budget: opts.solve_budget,
             mode: "unknown",
@@ -446,7 +447,7 @@ impl<'a> Session<'a> {
         write_row(&mut self.csv, &record)
             .and_then(|_| self.csv.flush())
             .map_err(|e| format!("controller: trajectory.csv: {e}"))?;
-        self.records.push(record);
+        self.tracking.push(&record);
         if self.answered % 50 == 0 {
             // Periodic summary, so a run killed later still leaves a recent one.
             self.write(None)?;
@@ -481,7 +482,7 @@ impl<'a> Session<'a> {
     fn summary(&self, end: Option<RunEnd>) -> RunSummary {
         let opts = self.opts;
         let tracking = self.law.as_ref().map(|l| {
-            TrackingSummary::from_records(
+            self.tracking.summary(
                 RunLabels {
                     law: opts.law.law.name(),
                     formulation: opts.law.formulation.name(),
@@ -492,7 +493,6 @@ impl<'a> Session<'a> {
                     inertia_scale: f64::NAN,
                     infeasibility_reason: l.structural_infeasibility(),
                 },
-                &self.records,
                 None,
             )
         });

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use controller::law::{model_spec, ControlLaw, RhcController};
 use controller::offline::SolverKind;
-use controller::records::{write_row, StepRecord};
+use controller::records::{write_row, StepRecord, TrackingAccumulator};
 use controller::run::DeadlineMonitor;
 use shared::alloc_count::{count_allocations, CountingAllocator};
 use shared::config::{Config, Formulation, VertexSet};
@@ -50,6 +50,17 @@ fn hot_path_pieces_allocate_nothing_after_warm_up() {
     let mut rec = LatencyRecorder::new(2000);
     assert_eq!(allocations(5, 1000, || rec.record_ns(1 + k * 977 % 100_000_000)), 0, "timing recorder");
     let record = StepRecord { t: 0.0, z, z_d: z, output, gain_age_steps: 0 };
+    // the running tracking summary, over a week of 10 Hz steps' worth of time
+    let mut tracking = TrackingAccumulator::new(config.simulation.period_s);
+    let mut step = record;
+    assert_eq!(
+        allocations(5, 10_000, || {
+            step.t += config.simulation.period_s;
+            tracking.push(&step);
+        }),
+        0,
+        "tracking accumulator"
+    );
     let mut buf = Vec::with_capacity(1 << 20);
     assert_eq!(
         allocations(5, 1000, || {
