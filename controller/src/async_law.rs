@@ -65,22 +65,26 @@ impl AsyncRhc {
         let worker_shared = Arc::clone(&shared);
         let worker = std::thread::Builder::new()
             .name("lmi-solver".into())
-            .spawn(move || loop {
-                let (request, budget) = {
+            .spawn(move || {
+                // the loop answers every state with the newest gain: the solve must not hold it
+                let _ = shared::rt::demote_current_thread();
+                loop {
+                    let (request, budget) = {
+                        let mut slots = worker_shared.slots.lock().unwrap_or_else(|p| p.into_inner());
+                        loop {
+                            if slots.stop {
+                                return;
+                            }
+                            if let Some(r) = slots.request.take() {
+                                break (r, slots.budget);
+                            }
+                            slots = worker_shared.wake.wait(slots).unwrap_or_else(|p| p.into_inner());
+                        }
+                    };
+                    let outcome = solve_and_verify(solver.as_mut(), &request.data, budget, tolerance);
                     let mut slots = worker_shared.slots.lock().unwrap_or_else(|p| p.into_inner());
-                    loop {
-                        if slots.stop {
-                            return;
-                        }
-                        if let Some(r) = slots.request.take() {
-                            break (r, slots.budget);
-                        }
-                        slots = worker_shared.wake.wait(slots).unwrap_or_else(|p| p.into_inner());
-                    }
-                };
-                let outcome = solve_and_verify(solver.as_mut(), &request.data, budget, tolerance);
-                let mut slots = worker_shared.slots.lock().unwrap_or_else(|p| p.into_inner());
-                slots.completed = Some(Completed { step: request.step, outcome });
+                    slots.completed = Some(Completed { step: request.step, outcome });
+                }
             })
             .expect("spawn the solver thread");
         AsyncRhc {

@@ -55,20 +55,24 @@ impl FileWriter {
     pub fn spawn(name: &str) -> std::io::Result<FileWriter> {
         let shared = Arc::new(Shared::default());
         let s = shared.clone();
-        let thread = std::thread::Builder::new().name(name.into()).spawn(move || loop {
-            let job = {
-                let mut slot = s.lock();
-                while slot.pending.is_none() && !slot.closed {
-                    slot = s.wake.wait(slot).unwrap_or_else(|p| p.into_inner());
+        let thread = std::thread::Builder::new().name(name.into()).spawn(move || {
+            // file I/O must never compete with the loop at its real-time priority
+            let _ = crate::rt::demote_current_thread();
+            loop {
+                let job = {
+                    let mut slot = s.lock();
+                    while slot.pending.is_none() && !slot.closed {
+                        slot = s.wake.wait(slot).unwrap_or_else(|p| p.into_inner());
+                    }
+                    match slot.pending.take() {
+                        Some(job) => job,
+                        None => return,
+                    }
+                };
+                // the I/O happens without the lock: an offer meanwhile only fills the slot
+                if let Err(e) = write_atomic(&job.0, &job.1) {
+                    s.lock().error.get_or_insert_with(|| format!("{}: {e}", job.0.display()));
                 }
-                match slot.pending.take() {
-                    Some(job) => job,
-                    None => return,
-                }
-            };
-            // the I/O happens without the lock: an offer meanwhile only fills the slot
-            if let Err(e) = write_atomic(&job.0, &job.1) {
-                s.lock().error.get_or_insert_with(|| format!("{}: {e}", job.0.display()));
             }
         })?;
         Ok(FileWriter { shared, thread: Some(thread), superseded: 0 })

@@ -475,6 +475,8 @@ impl Scanner {
         let thread = std::thread::Builder::new()
             .name(format!("{role}-liveness"))
             .spawn(move || {
+                // a clean-up can take 0.4 s: never at the loop's real-time priority or CPU
+                let _ = crate::rt::demote_current_thread();
                 while !s.stop.load(Ordering::Acquire) {
                     if s.requested.swap(false, Ordering::AcqRel) {
                         let n = cleanup_dead_nodes(&config);

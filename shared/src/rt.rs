@@ -3,6 +3,15 @@
 //! Each request that the system refuses is reported; without `--strict-rt` the process says
 //! so on stderr and continues (a development machine has no CAP_SYS_NICE), with it the
 //! process exits non-zero (a real-time rig must not silently run without its guarantees).
+//!
+//! Only the thread that runs the loop gets the real-time treatment. Linux threads inherit
+//! their creator's policy and CPU mask, so a helper started after [`RtArgs::apply`] (the
+//! checkpoint writer, the endpoint's dead-node scanner, the async law's solver) would otherwise
+//! run under SCHED_FIFO at the loop's priority on the loop's CPU, where a 50 ms solve or a
+//! 400 ms dead-node clean-up cannot be preempted by the loop it serves. Helpers call
+//! [`demote_current_thread`] first.
+
+use std::sync::OnceLock;
 
 use thread_priority::{
     set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy, ThreadPriority,
@@ -68,6 +77,7 @@ impl RtArgs {
     pub fn apply(&self, who: &str) -> Result<RtReport, String> {
         let mut report = RtReport::default();
         if let Some(cpu) = self.cpu {
+            remember_process_cpus();
             let ids = core_affinity::get_core_ids().unwrap_or_default();
             match ids.iter().find(|c| c.id == cpu) {
                 Some(id) if core_affinity::set_for_current(*id) => report.pinned_cpu = Some(cpu),
@@ -107,6 +117,50 @@ impl RtArgs {
     }
 }
 
+/// The CPU mask the process had before [`RtArgs::apply`] pinned a thread (helpers go back to it).
+static PROCESS_CPUS: OnceLock<libc::cpu_set_t> = OnceLock::new();
+
+fn remember_process_cpus() {
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity fills it for the calling thread.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } == 0 {
+        let _ = PROCESS_CPUS.set(set);
+    }
+}
+
+/// Puts the calling thread back to ordinary scheduling: SCHED_OTHER when it inherited a
+/// real-time policy, and the process's CPUs from before any pinning. Lowering one's own
+/// priority and widening to the process's own mask need no privilege; a failure is returned
+/// for the caller to report, never fatal.
+pub fn demote_current_thread() -> Result<(), String> {
+    // SAFETY: plain libc calls on the calling thread (id 0) with valid, initialised arguments.
+    unsafe {
+        let policy = libc::sched_getscheduler(0);
+        if policy == libc::SCHED_FIFO || policy == libc::SCHED_RR {
+            let param = libc::sched_param { sched_priority: 0 };
+            if libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) != 0 {
+                return Err(format!("back to SCHED_OTHER: {}", std::io::Error::last_os_error()));
+            }
+        }
+        if let Some(set) = PROCESS_CPUS.get() {
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0 {
+                return Err(format!("back to the process's CPUs: {}", std::io::Error::last_os_error()));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The calling thread's (scheduling policy, number of CPUs it may run on).
+pub fn current_thread_scheduling() -> (i32, usize) {
+    // SAFETY: as in demote_current_thread.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set);
+        (libc::sched_getscheduler(0), libc::CPU_COUNT(&set) as usize)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -132,6 +186,33 @@ mod tests {
     fn nothing_requested_nothing_refused() {
         let report = RtArgs::default().apply("test").unwrap();
         assert_eq!(report, RtReport::default());
+    }
+
+    /// A helper started by a pinned (and, where permitted, SCHED_FIFO) thread inherits both;
+    /// after demote_current_thread it runs under SCHED_OTHER on the process's CPUs again.
+    #[test]
+    fn a_demoted_helper_leaves_the_loop_threads_cpu_and_priority() {
+        let (_, all_cpus) = current_thread_scheduling();
+        let cpu = core_affinity::get_core_ids().unwrap()[0].id;
+        let (report, inherited, demoted) = std::thread::spawn(move || {
+            let report = RtArgs { cpu: Some(cpu), fifo_priority: Some(5), ..Default::default() }.apply("test").unwrap();
+            let inherited = std::thread::spawn(current_thread_scheduling).join().unwrap();
+            let demoted = std::thread::spawn(|| {
+                demote_current_thread().unwrap();
+                current_thread_scheduling()
+            })
+            .join()
+            .unwrap();
+            (report, inherited, demoted)
+        })
+        .join()
+        .unwrap();
+        assert_eq!(report.pinned_cpu, Some(cpu));
+        assert_eq!(inherited.1, 1, "a new thread inherits the pinning");
+        if report.fifo_priority.is_some() {
+            assert_eq!(inherited.0, libc::SCHED_FIFO, "a new thread inherits SCHED_FIFO");
+        }
+        assert_eq!(demoted, (libc::SCHED_OTHER, all_cpus));
     }
 
     #[test]
