@@ -1494,7 +1494,7 @@ impl IpmSolver {
                 blk.zinv_valid = false;
                 by_dim!(blk.dim, upper_inverse(&blk.us, &mut blk.usinv));
                 by_dim!(blk.dim, transpose(&blk.usinv, &mut blk.lsinv));
-                by_dim!(blk.dim, mul_upper_lower(&blk.usinv, &blk.lsinv, &mut blk.sinv));
+                by_dim!(blk.dim, mul_upper_full(&blk.usinv, &blk.lsinv, &mut blk.sinv));
             }
             // Residuals.
             let mut fz = [0.0; NV];
@@ -2222,24 +2222,8 @@ fn upper_inverse<const K: usize>(u: &Mat, x: &mut Mat) {
     }
 }
 
-/// out = X L for upper X and lower L (= X X' when L = X', i.e. S^-1 from U^-1).
-#[inline(always)]
-fn mul_upper_lower<const K: usize>(x: &Mat, l: &Mat, out: &mut Mat) {
-    for r in 0..K {
-        let mut acc = [0.0; D];
-        let xr = row(x, r);
-        for k in r..K {
-            let f = xr[k];
-            let lk = row(l, k);
-            for c in 0..K {
-                acc[c] += f * lk[c];
-            }
-        }
-        *row_mut(out, r) = acc;
-    }
-}
-
-/// out = X A for upper-triangular X.
+/// out = X A for upper-triangular X (also X L for a lower L: with L = X' that is X X', i.e.
+/// S^-1 from U^-1).
 #[inline(always)]
 fn mul_upper_full<const K: usize>(x: &Mat, a: &Mat, out: &mut Mat) {
     for r in 0..K {
@@ -2603,7 +2587,7 @@ mod tests {
         assert!(by_dim!(d, chol_axpy(m, &[0.0; DD], 0.0, &mut u)));
         by_dim!(d, upper_inverse(&u, &mut ui));
         by_dim!(d, transpose(&ui, &mut li));
-        by_dim!(d, mul_upper_lower(&ui, &li, &mut inv));
+        by_dim!(d, mul_upper_full(&ui, &li, &mut inv));
         inv
     }
 
@@ -2807,8 +2791,8 @@ mod tests {
             black_box(&x);
         });
         transpose::<D>(&x, &mut l);
-        time("mul_upper_lower", &mut || {
-            mul_upper_lower::<D>(black_box(&x), &l, &mut o);
+        time("mul_upper_full (X L)", &mut || {
+            mul_upper_full::<D>(black_box(&x), &l, &mut o);
             black_box(&o);
         });
         time("mul_full_upper", &mut || {
