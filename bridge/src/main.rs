@@ -18,7 +18,9 @@
 //! endpoint, and the loop resumes.
 //!
 //! Exit codes: 0 stopped by SIGINT/SIGTERM or `--max-runtime-s`; 2 bad arguments; 3 refused
-//! peer (contract mismatch); 1 any other failure. `DIR/bridge_summary.json` is written at exit.
+//! peer (contract mismatch); 1 any other failure. `DIR/bridge_summary.json` is written at exit,
+//! and rewritten every [`CHECKPOINT_EVERY`] while running (`end: "running"`) by a writer thread,
+//! so a killed bridge leaves its counts up to the last second.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -36,6 +38,7 @@ use zenoh::Wait;
 use bridge::local::{wait_readable, ControllerSide, LocalLink, LocalRole, PlantSide, Readiness, Side, Waker};
 use bridge::summary::{self, BridgeSummary, FrameCounts, Latencies, LinkCounts};
 use bridge::wire::{self, Frame, WireSample};
+use shared::background::FileWriter;
 use shared::contract::{mono_now_ns, CONTRACT_VERSION, DEFAULT_PREFIX};
 use shared::ipc::{init_iceoryx2_logging, IpcConfig};
 use shared::rt::RtArgs;
@@ -309,7 +312,16 @@ struct Bridge<R: LocalRole> {
     to_local: LatencyRecorder,
     remote_rt: LatencyRecorder,
     turnaround: LatencyRecorder,
+    // checkpoints
+    checkpoints: FileWriter,
+    next_checkpoint_ns: u64,
+    checkpoint_failed: bool,
 }
+
+/// How often the running bridge rewrites its summary. Rendering it costs tens of microseconds
+/// of the forwarding thread once a second; the file I/O (which can block for 0.1-0.6 s on this
+/// VM's ext4) is on the writer thread.
+const CHECKPOINT_EVERY: Duration = Duration::from_secs(1);
 
 /// Number of consecutive scans without the local process before it is declared gone.
 const ABSENT_SCANS: u32 = 3;
@@ -354,6 +366,14 @@ fn spawn_presence_thread<T: Send + 'static>(cfg: IpcConfig, node: &'static str, 
 }
 
 fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>) {
+    // the output directory first: a bridge that cannot leave a summary does not start
+    if let Err(e) = std::fs::create_dir_all(&s.out) {
+        return (fatal("failed", 2, format!("--out {}: {e}", s.out.display())), None);
+    }
+    let checkpoints = match FileWriter::spawn("checkpoints") {
+        Ok(w) => w,
+        Err(e) => return (fatal("failed", 1, format!("starting the checkpoint writer: {e}")), None),
+    };
     let waker = match Waker::new() {
         Ok(w) => Arc::new(w),
         Err(e) => return (fatal("failed", 1, format!("eventfd: {e}")), None),
@@ -465,6 +485,9 @@ fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>) {
         to_local: LatencyRecorder::new(0),
         remote_rt: LatencyRecorder::new(0),
         turnaround: LatencyRecorder::new(0),
+        checkpoints,
+        next_checkpoint_ns: 0,
+        checkpoint_failed: false,
     };
     eprintln!(
         "bridge: {} on prefix {:?}, keys {}/*, zenoh id {}, listen {:?}, connect {:?}, contract {}",
@@ -482,8 +505,10 @@ fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>) {
 
     // Teardown: the local process sees its peer leave, the remote bridge sees us leave.
     b.link.close();
-    b.counts.endpoint_creates = b.link.creates;
-    b.counts.endpoint_drops = b.link.drops;
+    // the last checkpoint lands before the final summary, never after it
+    if let Err(e) = b.checkpoints.finish() {
+        b.warn_checkpoint(&e);
+    }
     if let Some(t) = b.peer_token.take() {
         let _ = t.undeclare().wait();
     }
@@ -504,6 +529,10 @@ impl<R: LocalRole> Bridge<R> {
             let now = mono_now_ns();
             if self.s.max_runtime_ns.is_some_and(|m| now - started >= m) {
                 return Outcome { end: "max_runtime", detail: None, exit_code: 0 };
+            }
+            if now >= self.next_checkpoint_ns {
+                self.next_checkpoint_ns = now + CHECKPOINT_EVERY.as_nanos() as u64;
+                self.checkpoint(now, started);
             }
             // Drain every wake-up source before looking for work, then block: nothing that
             // arrives after this point can be missed.
@@ -736,8 +765,27 @@ impl<R: LocalRole> Bridge<R> {
         None
     }
 
+    /// Offers the summary so far (`end: "running"`) to the writer thread. A failed write is
+    /// reported once and the bridge goes on forwarding: the loop matters more than its record.
+    fn checkpoint(&mut self, now: u64, started: u64) {
+        let running = Outcome { end: "running", detail: None, exit_code: -1 };
+        let text = summary::render(&self.summary(&running, (now - started) as f64 / 1e9));
+        if let Err(e) = self.checkpoints.offer(summary::path(&self.s.out), text) {
+            self.warn_checkpoint(&e);
+        }
+    }
+
+    fn warn_checkpoint(&mut self, e: &str) {
+        if !self.checkpoint_failed {
+            self.checkpoint_failed = true;
+            eprintln!("bridge: writing a summary checkpoint failed (forwarding goes on): {e}");
+        }
+    }
+
     fn summary(&mut self, o: &Outcome, runtime_s: f64) -> BridgeSummary {
         self.frames.local_superseded = self.link.stats().superseded;
+        self.counts.endpoint_creates = self.link.creates;
+        self.counts.endpoint_drops = self.link.drops;
         let plant_side = R::SIDE == Side::PlantSide;
         BridgeSummary {
             role: R::SIDE.name(),

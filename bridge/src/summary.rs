@@ -2,7 +2,7 @@
 //! forwarding latencies (all measured on this host's `CLOCK_MONOTONIC`; nothing here compares
 //! the two hosts' clocks).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use shared::timing::LatencyStats;
@@ -82,9 +82,11 @@ pub struct BridgeSummary {
     pub connect: Vec<String>,
     pub lease_ms: u64,
     pub contract_id: String,
-    /// `stopped` (SIGINT/SIGTERM), `max_runtime`, `refused_peer`, `failed`.
+    /// `stopped` (SIGINT/SIGTERM), `max_runtime`, `refused_peer`, `failed`; `running` in a
+    /// checkpoint written during the run (what a killed bridge leaves behind).
     pub end: String,
     pub end_detail: Option<String>,
+    /// The process's exit code; -1 in a checkpoint.
     pub exit_code: i32,
     pub runtime_s: f64,
     /// Payload sent / received (`state` or `torque`).
@@ -95,10 +97,19 @@ pub struct BridgeSummary {
     pub latency: Latencies,
 }
 
+/// Where the summary of a bridge with output directory `dir` goes.
+pub fn path(dir: &Path) -> PathBuf {
+    dir.join("bridge_summary.json")
+}
+
+/// The summary as written to the file.
+pub fn render(s: &BridgeSummary) -> String {
+    serde_json::to_string_pretty(s).expect("the summary is plain data") + "\n"
+}
+
 /// Writes `dir/bridge_summary.json` atomically (temporary file, then rename).
 pub fn write(dir: &Path, s: &BridgeSummary) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let path = dir.join("bridge_summary.json");
-    let text = serde_json::to_string_pretty(s).map_err(|e| e.to_string())? + "\n";
-    shared::background::write_atomic(&path, &text).map_err(|e| format!("{}: {e}", path.display()))
+    let path = path(dir);
+    shared::background::write_atomic(&path, &render(s)).map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -522,6 +522,11 @@ fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
     assert!(detect < 500.0, "a killed bridge was noticed after {detect} ms");
     let a2 = l.json("bridge-a2/bridge_summary.json");
     assert!(u(&a2, "/frames/published") >= 100, "{a2}");
+    // the killed bridge left its last checkpoint (at most 1 s old; it had forwarded for > 3 s)
+    let a = l.json("bridge-a/bridge_summary.json");
+    assert_eq!((a["end"].as_str(), a["exit_code"].as_i64()), (Some("running"), Some(-1)), "{a}");
+    assert!(u(&a, "/frames/sent") >= 20 && u(&a, "/frames/published") >= 20, "{a}");
+    assert!(f(&a, "/runtime_s") >= 2.0, "{a}");
 }
 
 /// A bridge built from another contract is refused by both sides with a clear message, before
@@ -574,8 +579,10 @@ fn an_unreachable_far_end_looks_like_no_controller() {
 /// Bad arguments: exit 2, the message names the option.
 #[test]
 fn bad_arguments_exit_2_naming_the_option() {
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["--role", "plant-side"], "--listen / --connect"),
+        // checked before anything opens: the listen port is never bound
+        (&["--role", "plant-side", "--listen", "tcp/127.0.0.1:17999", "--out", "/dev/null/bridge"], "--out /dev/null/bridge"),
         (&["--role", "plant-side", "--listen", "tcp/nonsense"], "--listen"),
         (&["--role", "plant-side", "--connect", "udp/127.0.0.1:7447"], "TCP transport only"),
         (&["--role", "controller-side", "--connect", "tcp/127.0.0.1:7447", "--prefix", "a/b"], "prefix"),
