@@ -531,10 +531,6 @@ impl<R: LocalRole> Bridge<R> {
             if self.s.max_runtime_ns.is_some_and(|m| now - started >= m) {
                 return Outcome { end: "max_runtime", detail: None, exit_code: 0 };
             }
-            if now >= self.next_checkpoint_ns {
-                self.next_checkpoint_ns = now + CHECKPOINT_EVERY.as_nanos() as u64;
-                self.checkpoint(now, started);
-            }
             // Drain every wake-up source before looking for work, then block: nothing that
             // arrives after this point can be missed.
             self.waker.drain();
@@ -550,6 +546,13 @@ impl<R: LocalRole> Bridge<R> {
                 Ok(Some(v)) => self.forward_out(v),
                 Ok(None) => {}
                 Err(e) => return fatal("failed", 1, format!("reading the local {}: {e}", R::Out::KIND.name())),
+            }
+            // after the forwarding, so no sample that woke this pass waits for it; none after
+            // a failed write (the writer's error is sticky: every later offer would fail too)
+            let now = mono_now_ns();
+            if !self.checkpoint_failed && now >= self.next_checkpoint_ns {
+                self.next_checkpoint_ns = now + CHECKPOINT_EVERY.as_nanos() as u64;
+                self.checkpoint(now, started);
             }
             let mut fds = [self.waker.fd(), -1];
             let n = match self.link.doorbell_fd() {
@@ -767,7 +770,8 @@ impl<R: LocalRole> Bridge<R> {
     }
 
     /// Offers the summary so far (`end: "running"`) to the writer thread. A failed write is
-    /// reported once and the bridge goes on forwarding: the loop matters more than its record.
+    /// reported once, ends the checkpoints, and the bridge goes on forwarding: the loop matters
+    /// more than its record (the final summary is still attempted at exit).
     fn checkpoint(&mut self, now: u64, started: u64) {
         let running = Outcome { end: "running", detail: None, exit_code: -1 };
         let text = summary::render(&self.summary(&running, (now - started) as f64 / 1e9));
