@@ -173,23 +173,29 @@ pub struct Observation {
     /// The whole input u = u_d + u_e sent for this sample.
     pub u: Input,
     pub certificate: Option<Certificate>,
+    /// The law bounded this step's input error to the input limit, so u_e is not F e: the
+    /// certificate's decrease is for u = F e and does not speak for the transition that follows.
+    pub input_clamped: bool,
     /// The period that ended with this sample applied the previous answer (no hold, no safe
     /// state, no skipped period); always true off line.
     pub previous_applied: bool,
 }
 
-/// N-of-M window over judged steps (M <= 64).
+/// N-of-M window over the last M samples (M <= 64): one bit per sample, set when that
+/// sample's transition was judged and violated the decrease. Samples not judged (noise floor,
+/// far from the reference, held, clamped) and samples the monitor never saw (skipped periods)
+/// age the window like any other, so violations far apart in time do not add up.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Window {
     bits: u64,
-    len: u32,
 }
 
 impl Window {
-    fn push(&mut self, violated: bool, m: u32) {
+    /// Moves the window on by `samples` (>= 1) and records the newest one.
+    fn push(&mut self, violated: bool, m: u32, samples: u64) {
         let mask = if m >= 64 { u64::MAX } else { (1u64 << m) - 1 };
-        self.bits = ((self.bits << 1) | u64::from(violated)) & mask;
-        self.len = (self.len + 1).min(m);
+        let shifted = if samples >= 64 { 0 } else { self.bits << samples };
+        self.bits = (shifted | u64::from(violated)) & mask;
     }
     fn count(&self) -> u32 {
         self.bits.count_ones()
@@ -296,6 +302,7 @@ struct Previous {
     u_e: Input,
     u: Input,
     certificate: Option<Certificate>,
+    input_clamped: bool,
 }
 
 /// The monitor, estimator and verdict of one run. `observe` is O(1) and allocation-free.
@@ -386,7 +393,10 @@ impl AssuranceMonitor {
             u_e: obs.u_e,
             u: obs.u,
             certificate: obs.certificate,
+            input_clamped: obs.input_clamped,
         });
+        // samples since the previous observation (a new plant run starts the count again)
+        let samples = previous.map_or(1, |p| obs.seq.wrapping_sub(p.seq).clamp(1, 64));
         let transition = previous.filter(|p| obs.previous_applied && obs.seq == p.seq.wrapping_add(1));
         let mut decrease_judged = None;
         if let Some(p) = transition {
@@ -404,7 +414,7 @@ impl AssuranceMonitor {
                     self.relative.record(rel);
                 }
                 let (e_pos, e_heading) = (p.e_model[0].hypot(p.e_model[1]), p.e_model[2].abs());
-                if required >= self.cfg.min_decrease && e_pos <= self.cfg.judge_within_m && e_heading <= self.cfg.judge_within_rad {
+                if !p.input_clamped && required >= self.cfg.min_decrease && e_pos <= self.cfg.judge_within_m && e_heading <= self.cfg.judge_within_rad {
                     let violated = margin > self.cfg.decrease_tolerance * required;
                     self.judged += 1;
                     self.violations += u64::from(violated);
@@ -412,9 +422,7 @@ impl AssuranceMonitor {
                 }
             }
         }
-        if let Some(v) = decrease_judged {
-            self.window.push(v, self.cfg.window);
-        }
+        self.window.push(decrease_judged == Some(true), self.cfg.window, samples);
         step.ellipsoid = obs.certificate.and_then(|c| ellipsoid_value(&c.q, &obs.e_model));
         if let Some(v) = step.ellipsoid {
             self.ellipsoids.record(v);
@@ -530,6 +538,7 @@ pub fn observation(
         u_e: out.u_e,
         u: out.u,
         certificate,
+        input_clamped: out.input_clamped,
         previous_applied,
     }
 }
@@ -635,17 +644,26 @@ mod tests {
     }
 
     #[test]
-    fn the_window_counts_the_last_m() {
+    fn the_window_counts_the_last_m_samples() {
         let mut w = Window::default();
         for k in 0..100 {
-            w.push(k % 3 == 0, 10);
+            w.push(k % 3 == 0, 10, 1);
         }
         assert!(w.count() <= 4 && w.count() >= 3);
         let mut all = Window::default();
         for _ in 0..70 {
-            all.push(true, 64);
+            all.push(true, 64, 1);
         }
         assert_eq!(all.count(), 64);
+        // skipped samples age it: 9 violations, then a gap of 15 samples leaves 5 of them
+        let mut gap = Window::default();
+        for _ in 0..9 {
+            gap.push(true, 20, 1);
+        }
+        gap.push(false, 20, 15);
+        assert_eq!(gap.count(), 5);
+        gap.push(false, 20, 100);
+        assert_eq!(gap.count(), 0);
     }
 
     #[test]
@@ -661,7 +679,7 @@ mod tests {
     }
 
     fn obs(seq: u64, z: State, u: Input, cert: Option<Certificate>) -> Observation {
-        Observation { seq, z, e_model: Vector5::zeros(), u_e: Input::zeros(), u, certificate: cert, previous_applied: true }
+        Observation { seq, z, e_model: Vector5::zeros(), u_e: Input::zeros(), u, certificate: cert, input_clamped: false, previous_applied: true }
     }
 
     /// Exact v, omega transitions of a plant with the given gains and excitation.
@@ -698,6 +716,39 @@ mod tests {
                 assert!(s.first_detection_step.unwrap() <= 20, "{s:?}");
             }
         }
+    }
+
+    /// Observations whose error never shrinks (V constant: margin = required, a violation
+    /// when judged) near the reference; `clamped(k)` and `seq(k)` say which input was bounded
+    /// and which sample step k is.
+    fn stuck(monitor: &mut AssuranceMonitor, steps: u64, clamped: impl Fn(u64) -> bool, seq: impl Fn(u64) -> u64) -> AssuranceSummary {
+        let cert = Certificate { q: Matrix5::identity(), gamma: 1.0 };
+        for k in 0..steps {
+            let mut o = obs(seq(k), State::zeros(), Input::zeros(), Some(cert));
+            o.e_model = Vector5::new(0.1, 0.0, 0.0, 0.0, 0.0);
+            o.input_clamped = clamped(k);
+            monitor.observe(k as f64 * 0.1, &o);
+        }
+        monitor.summary()
+    }
+
+    #[test]
+    fn the_decrease_verdict_needs_n_violations_among_the_last_m_samples_of_unclamped_inputs() {
+        let config = Config::default();
+        let (m, n) = (config.assurance.window as u64, config.assurance.violations as u64);
+        // every transition judged and violated: raised once the window holds N of them
+        let s = stuck(&mut AssuranceMonitor::new(&config), 40, |_| false, |k| k);
+        assert_eq!(s.outside_design_events, 1, "{s:?}");
+        assert_eq!(s.first_detection_cause, Some(OutsideCause::Decrease));
+        assert_eq!(s.first_detection_step, Some(n), "{s:?}");
+        // a clamped input is not u = F e: its transition is checked but not judged
+        let s = stuck(&mut AssuranceMonitor::new(&config), 40, |_| true, |k| k);
+        assert_eq!((s.checked_steps, s.judged_steps, s.outside_design_events), (39, 0, 0), "{s:?}");
+        // the same violations, one every M / N + 1 samples (seq jumps over the others):
+        // never N within M samples, however many there are
+        let s = stuck(&mut AssuranceMonitor::new(&config), 400, |_| false, |k| (k / 2) * (m / n + 1) * 2 + k % 2);
+        assert!(s.decrease_violations >= 150, "{s:?}");
+        assert_eq!(s.outside_design_events, 0, "{s:?}");
     }
 
     #[test]

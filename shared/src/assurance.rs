@@ -27,7 +27,8 @@ pub struct AssuranceConfig {
     /// (docs/assurance.md measures the margin against the error).
     pub judge_within_m: f64,
     pub judge_within_rad: f64,
-    /// `outside_design` by decrease: `violations` of the last `window` judged steps.
+    /// `outside_design` by decrease: `violations` judged violations among the last `window`
+    /// samples.
     pub window: u32,
     pub violations: u32,
     /// Forgetting factor of the recursive least-squares estimates (0 < lambda <= 1; the
