@@ -492,7 +492,10 @@ impl<R: LocalRole> Bridge<R> {
                             self.counts.loss_detect_ms.push((ms * 1000.0).round() / 1000.0);
                         }
                     }
-                    eprintln!("bridge: {} bridge {zid} lost (last frame {:.0} ms ago)", side, silent_ms.unwrap_or(f64::NAN));
+                    match silent_ms {
+                        Some(ms) => eprintln!("bridge: {side} bridge {zid} lost (last frame {ms:.0} ms ago)"),
+                        None => eprintln!("bridge: {side} bridge {zid} lost (no frame from it yet)"),
+                    }
                     // its process announcements went with it
                     if self.remote_peers.remove(*zid) {
                         self.counts.remote_peer_downs += 1;

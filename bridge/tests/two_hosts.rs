@@ -927,7 +927,13 @@ fn rogue_peers_get_no_sample_and_send_no_torque_and_a_second_peer_is_refused() {
     assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
     let a = l.json("bridge-a/bridge_summary.json");
     assert_eq!(u(&a, "/frames/received"), 201, "{a}");
-    assert_eq!(u(&a, "/link/remote_bridge_ups"), 1, "only the real peer was ever seen: {a}");
+    // Only the real peer was ever seen: every session bridge-a logged is bridge-b's. (Its link
+    // may blink under load, a 1 s lease on two busy cores, and come back as the same peer:
+    // counted as another up, not another peer.)
+    let real = l.json("bridge-b/bridge_summary.json")["zenoh_id"].as_str().unwrap().to_string();
+    let sessions: Vec<String> = ba.log_text().lines().filter_map(|line| line.strip_prefix("bridge: controller-side bridge ")?.strip_suffix(" connected").map(str::to_string)).collect();
+    assert_eq!(sessions.len() as u64, u(&a, "/link/remote_bridge_ups"), "{a}\n{}", ba.log_text());
+    assert!(!sessions.is_empty() && sessions.iter().all(|id| *id == real), "a peer other than bridge-b ({real}) was seen: {sessions:?}");
     assert_eq!(u(&a, "/link/endpoint_creates"), 1, "{a}");
     assert!(u(&a, "/security/refused/tls_handshakes") >= 3 && u(&a, "/security/refused/wrong_identity") >= 1 && u(&a, "/security/refused/second_peer") >= 1, "{a}");
     let bridged = plant_rows(&l.dir.join("plant/plant.csv"));

@@ -33,10 +33,22 @@ fn csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
 
 #[test]
 fn reference_frame_independent_tracks_all_three_mass_cases_within_the_bound() {
+    // The whole 20 s with the IPM (a clarabel solve takes ~0.1 s, 600 of them a minute of the
+    // suite); the default solver, clarabel, on the first 2 s must start from the same gamma0.
     let dir = out_dir("rf");
-    let out = controller(&["offline", "--out", dir.to_str().unwrap()]);
+    let out = controller(&["offline", "--solver", "ipm", "--out", dir.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let default_dir = out_dir("rf-default");
+    let out = controller(&["offline", "--duration", "2", "--out", default_dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let default = summary(&default_dir);
     let s = summary(&dir);
+    for (c, d) in s["cases"].as_array().unwrap().iter().zip(default["cases"].as_array().unwrap()) {
+        assert_eq!((d["solver"].as_str(), d["steps"].as_u64(), d["status0"].as_str()), (Some("clarabel"), Some(20), Some("solved")), "{d}");
+        let (g, gd) = (c["gamma0"].as_f64().unwrap(), d["gamma0"].as_f64().unwrap());
+        assert!((g - gd).abs() <= 1e-4 * gd, "gamma0: ipm {g}, clarabel {gd}");
+    }
+    let _ = std::fs::remove_dir_all(&default_dir);
     let cases = s["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 3);
     let scales: Vec<f64> = cases.iter().map(|c| c["mass_scale"].as_f64().unwrap()).collect();
