@@ -156,7 +156,7 @@ pub fn simulate_monitored(
         let z_d = controller.reference_at(t).z;
         let obs = observation(config.controller.formulation, k as u64, &z, &z_d, &output, controller.certificate(), true);
         let assurance = monitor.observe(t, &obs);
-        let record = StepRecord { t, z, z_d, output, gain_age_steps: controller.gain_age_steps(), assurance };
+        let record = StepRecord { t, z, z_d, output, gain_age_steps: controller.gain_age_steps(), assurance, state_recv_mono_ns: None };
         sink(&record)?;
         records.push(record);
         z = integrate_zoh(&truth, &z, &output.u, sim.period_s, sim.rk4_substeps);

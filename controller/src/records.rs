@@ -27,6 +27,9 @@ pub struct StepRecord {
     pub gain_age_steps: u64,
     /// What the run-time assurance found at this step.
     pub assurance: AssuranceStep,
+    /// CLOCK_MONOTONIC (ns) when the state sample arrived (`controller run`; None off line):
+    /// the stamp to align the row with a rig's logs and with `plant.csv`'s `state_mono_ns`.
+    pub state_recv_mono_ns: Option<u64>,
 }
 
 impl StepRecord {
@@ -60,7 +63,10 @@ pub fn write_row(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
         r.gain_age_steps
     )?;
     crate::assurance::write_columns(w, &r.assurance)?;
-    writeln!(w)
+    match r.state_recv_mono_ns {
+        Some(ns) => writeln!(w, ",{ns}"),
+        None => writeln!(w, ","),
+    }
 }
 
 /// Counts of step outcomes by cause.
@@ -378,6 +384,7 @@ mod tests {
             },
             gain_age_steps: 0,
             assurance: AssuranceStep::default(),
+            state_recv_mono_ns: Some(42),
         }
     }
 
@@ -487,6 +494,11 @@ mod tests {
         write_row(&mut buf, &record(0.0, 1.0)).unwrap();
         let line = String::from_utf8(buf).unwrap();
         assert_eq!(line.trim_end().split(',').count(), CSV_HEADER.split(',').count());
-        assert!(CSV_HEADER.ends_with(&format!(",{}", crate::assurance::CSV_COLUMNS)));
+        assert!(CSV_HEADER.ends_with(&format!(",{},state_recv_mono_ns", crate::assurance::CSV_COLUMNS)));
+        assert!(line.trim_end().ends_with(",42"), "{line}");
+        let off_line = StepRecord { state_recv_mono_ns: None, ..record(0.0, 1.0) };
+        let mut buf = Vec::new();
+        write_row(&mut buf, &off_line).unwrap();
+        assert!(String::from_utf8(buf).unwrap().trim_end().ends_with(','));
     }
 }

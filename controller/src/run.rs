@@ -537,7 +537,7 @@ impl<'a> Session<'a> {
             self.safe_commands += 1;
         }
         torque.step_ns = mono_now_ns().saturating_sub(received_ns);
-        let record = StepRecord { t: sample.plant_time_s, z, z_d, output, gain_age_steps, assurance };
+        let record = StepRecord { t: sample.plant_time_s, z, z_d, output, gain_age_steps, assurance, state_recv_mono_ns: Some(received_ns) };
         self.last_u = torque.u;
         if let Some(sent_ns) = self.publish(endpoint, torque, sample.seq, fault)? {
             self.step_rec.record_ns(sent_ns.saturating_sub(received_ns));

@@ -49,7 +49,7 @@ fn hot_path_pieces_allocate_nothing_after_warm_up() {
     );
     let mut rec = LatencyRecorder::new(2000);
     assert_eq!(allocations(5, 1000, || rec.record_ns(1 + k * 977 % 100_000_000)), 0, "timing recorder");
-    let record = StepRecord { t: 0.0, z, z_d: z, output, gain_age_steps: 0, assurance: Default::default() };
+    let record = StepRecord { t: 0.0, z, z_d: z, output, gain_age_steps: 0, assurance: Default::default(), state_recv_mono_ns: Some(1) };
     // the running tracking summary, over 10,000 steps (its last-5-s window wraps many times)
     let mut tracking = TrackingAccumulator::new(config.simulation.period_s);
     let mut step = record;

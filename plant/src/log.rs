@@ -33,11 +33,16 @@ use crate::counts::{Counters, PlantFaults};
 /// * `safe_state`: 1 when the watchdog's safe-state input was applied over the period.
 /// * `fault`: the fault this plant injected into the period's state sample (`drop`, `delay`,
 ///   `nan`, `stall`), empty if none.
-/// * `controller_run`: hex `controller_run_id` of the torque received (empty if none), so
-///   the answers of a restarted controller can be told apart.
+/// * `controller_run`: `controller_run_id` of the torque received, written as in every JSON
+///   (`0x` and 16 hex digits; empty if none), so the answers of a restarted controller can be
+///   told apart.
 /// * `flag_names`: the names of the bits set in `flags`, `|`-separated (`final|lockstep`).
 /// * `verdict_name`: `verdict` by name: its cause, then `|fallback` when that bit is set
 ///   (`budget_exceeded|fallback`; empty if no torque was received).
+/// * `state_mono_ns`: CLOCK_MONOTONIC (ns) when the period's state sample was published (a
+///   dropped one: when it would have been; empty for a skipped period), the sample's
+///   `send_mono_ns`: the stamp to align with a rig's logs and with the controller's
+///   `state_recv_mono_ns` on the same host.
 pub use shared::records::PLANT_CSV_HEADER;
 
 /// What happened to the torque of one period.
@@ -87,6 +92,7 @@ pub struct StepRow {
     pub safe_state: bool,
     pub fault: Option<FaultKind>,
     pub controller_run: Option<u64>,
+    pub state_mono_ns: Option<u64>,
 }
 
 /// Where the run is, handed to [`RowSink::checkpoint`] every [`CHECKPOINT_PERIODS`] periods.
@@ -210,7 +216,7 @@ fn format_row(w: &mut impl Write, r: &StepRow) -> io::Result<()> {
     }
     write!(w, "{},{},", u8::from(r.safe_state), r.fault.map_or("", fault_name))?;
     if let Some(id) = r.controller_run {
-        write!(w, "{id:x}")?;
+        write!(w, "{id:#018x}")?;
     }
     // the same flag word and verdict by name, for a reader without the contract at hand
     write!(w, ",")?;
@@ -218,7 +224,11 @@ fn format_row(w: &mut impl Write, r: &StepRow) -> io::Result<()> {
         write!(w, "{}{name}", if i > 0 { "|" } else { "" })?;
     }
     match r.verdict {
-        Some(v) => writeln!(w, ",{}{}", verdict::cause_name(v), if v & verdict::FALLBACK != 0 { "|fallback" } else { "" }),
+        Some(v) => write!(w, ",{}{}", verdict::cause_name(v), if v & verdict::FALLBACK != 0 { "|fallback" } else { "" })?,
+        None => write!(w, ",")?,
+    }
+    match r.state_mono_ns {
+        Some(ns) => writeln!(w, ",{ns}"),
         None => writeln!(w, ","),
     }
 }
@@ -252,6 +262,7 @@ mod tests {
             safe_state: false,
             fault: None,
             controller_run: Some(1),
+            state_mono_ns: Some(123),
         };
         log.row(&row).unwrap();
         log.row(&StepRow { seq: 5, z: [9.0; 5], torque: TorqueStatus::Final, ..row }).unwrap();
@@ -280,6 +291,7 @@ mod tests {
             safe_state: false,
             fault: None,
             controller_run: Some(0xabc),
+            state_mono_ns: Some(987_654_321),
         };
         log.row(&row).unwrap();
         log.row(&StepRow {
@@ -290,6 +302,7 @@ mod tests {
             safe_state: true,
             fault: Some(FaultKind::Nan),
             controller_run: None,
+            state_mono_ns: None,
             ..row
         })
         .unwrap();
@@ -309,9 +322,10 @@ mod tests {
         assert_eq!(f[10], "ok");
         let g: Vec<&str> = lines[2].split(',').collect();
         assert_eq!((g[9], g[10], g[11], g[14], g[15], g[16], g[17]), ("1", "late", "", "", "1", "nan", ""));
-        assert_eq!((f[15], f[16], f[17]), ("0", "", "abc"));
+        assert_eq!((f[15], f[16], f[17]), ("0", "", "0x0000000000000abc"));
         assert_eq!((f[13], f[18], f[19]), ("16", "lockstep", "on_time"));
         assert_eq!((g[18], g[19]), ("lockstep", ""));
+        assert_eq!((f[20], g[20]), ("987654321", ""));
         assert_eq!(lines[3].split(',').nth(10), Some("rejected_out_of_range"));
         let mut log = CsvLog::new(Vec::new(), true).unwrap();
         log.row(&StepRow { flags: state_flags::FINAL | state_flags::ABORTED | state_flags::LOCKSTEP, verdict: Some(verdict::BUDGET_EXCEEDED | verdict::FALLBACK), ..row }).unwrap();

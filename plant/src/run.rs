@@ -433,6 +433,7 @@ impl<S: RowSink> Loop<'_, S> {
             safe_state: false,
             fault: fault.filter(|f| *f != FaultKind::Exit),
             controller_run: None,
+            state_mono_ns: Some(sent),
         };
         let mut outcome = Served::Next;
         let mut trip: Option<&'static str> = None;
@@ -586,6 +587,7 @@ impl<S: RowSink> Loop<'_, S> {
             safe_state: false,
             fault: None,
             controller_run: None,
+            state_mono_ns: Some(sent),
         };
         match answer {
             Answer::Valid { torque, .. } => {
@@ -723,6 +725,7 @@ pub fn run(
                             safe_state: lp.safe,
                             fault: None,
                             controller_run: None,
+                            state_mono_ns: None,
                         };
                         lp.finish_period(row, u)?;
                         lp.counters.skipped_periods += 1;

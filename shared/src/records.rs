@@ -9,12 +9,12 @@ use serde::Serialize;
 /// run-time assurance's (docs/assurance.md), empty where a step has no value.
 pub const TRAJECTORY_CSV_HEADER: &str =
     "t,x,y,phi,v,omega,x_d,y_d,phi_d,v_d,omega_d,e1,e2,e3,e4,e5,u_e1,u_e2,u1,u2,gamma,status,solve_us,gain,clamped,iterations,gain_age,\
-decrease_margin,relative_margin,ellipsoid,beta_hat,beta_sigma,alpha_hat,alpha_sigma,outside_design";
+decrease_margin,relative_margin,ellipsoid,beta_hat,beta_sigma,alpha_hat,alpha_sigma,outside_design,state_recv_mono_ns";
 
 /// Columns of `plant.csv` (one row per period the plant integrated, plus the final sample);
 /// their meaning is documented at `plant::log`.
 pub const PLANT_CSV_HEADER: &str =
-    "seq,t,x,y,phi,v,omega,u1,u2,held,torque,round_trip_us,wakeup_jitter_us,flags,verdict,safe_state,fault,controller_run,flag_names,verdict_name";
+    "seq,t,x,y,phi,v,omega,u1,u2,held,torque,round_trip_us,wakeup_jitter_us,flags,verdict,safe_state,fault,controller_run,flag_names,verdict_name,state_mono_ns";
 
 /// Version of the layout of the JSON records (`summary.json` of every process and of
 /// `rehearse`, `timing.json`, `bench.json`, `bridge_summary.json`): raised when a key changes

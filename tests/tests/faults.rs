@@ -114,7 +114,8 @@ fn controller_crash_kill_9_the_plant_goes_safe_and_a_restarted_controller_resume
     let plant = plant_rows(&dir.join("plant/plant.csv"));
     let runs = &f["plant"][0]["controller_runs"];
     let (id1, id2) = (runs[0]["controller_run_id"].as_str().unwrap(), runs[1]["controller_run_id"].as_str().unwrap());
-    let csv_id = |id: &str| id.trim_start_matches("0x").trim_start_matches('0').to_string();
+    // written one way: the CSV column holds the JSON's string
+    let csv_id = |id: &str| id.to_string();
     let (run_col, torque_col, t_col) = (plant.col("controller_run"), plant.col("torque"), plant.col("t"));
     let applied1: Vec<&Vec<String>> = plant.rows.iter().filter(|r| r[run_col] == csv_id(id1) && r[torque_col] == "ok").collect();
     let answered1 = u64_at(runs, "/0/answered");

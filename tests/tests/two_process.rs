@@ -91,6 +91,16 @@ fn check_lockstep_run(dir: &Path, prefix: &str, steps: usize) -> f64 {
             assert!((a[k] - b[k]).abs() <= 5e-10, "plant.csv {col}[{k}] {} vs trajectory {}", a[k], b[k]);
         }
     }
+    // both records carry the state's monotonic stamps (one host, one clock): the controller
+    // received each state after the plant published it, and in the order published
+    let stamp = |csv: &Csv, col: &str, k: usize| -> u64 { csv.rows[k][csv.col(col)].parse().unwrap_or_else(|e| panic!("{col}[{k}]: {e}")) };
+    for k in 0..steps {
+        let (sent, received) = (stamp(&plant, "state_mono_ns", k), stamp(&traj, "state_recv_mono_ns", k));
+        assert!(received >= sent && received - sent < 60_000_000_000, "state {k}: sent {sent} ns, received {received} ns");
+        if k > 0 {
+            assert!(sent > stamp(&plant, "state_mono_ns", k - 1) && received > stamp(&traj, "state_recv_mono_ns", k - 1), "state {k}: stamps not increasing");
+        }
+    }
     let (torque, flags) = (plant.col("torque"), plant.col("flags"));
     for (k, r) in plant.rows.iter().enumerate() {
         let f: u32 = r[flags].parse().unwrap();

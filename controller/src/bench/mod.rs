@@ -511,7 +511,7 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
     let mut rec = LatencyRecorder::new(2000);
     a.timing_recorder = allocs_per_call(10, 1000, || rec.record_ns(12_345));
     let mut buf: Vec<u8> = Vec::with_capacity(1 << 20);
-    let record = StepRecord { t: t0, z: z0, z_d: z0, output, gain_age_steps: 0, assurance: Default::default() };
+    let record = StepRecord { t: t0, z: z0, z_d: z0, output, gain_age_steps: 0, assurance: Default::default(), state_recv_mono_ns: Some(t0 as u64) };
     a.csv_record = allocs_per_call(10, 1000, || {
         buf.clear();
         let _ = write_row(&mut buf, &record);

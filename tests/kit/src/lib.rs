@@ -243,8 +243,9 @@ impl Csv {
     }
 }
 
-/// Columns of the trajectory CSV that depend on timing, not on the trajectory.
-pub const TIMING_COLUMNS: [&str; 1] = ["solve_us"];
+/// Columns of the trajectory CSV that depend on timing, not on the trajectory (the solve
+/// time, and the arrival stamp a loop has and an offline run does not).
+pub const TIMING_COLUMNS: [&str; 2] = ["solve_us", "state_recv_mono_ns"];
 
 /// Compares two trajectory CSVs over the first `rows` rows: same header, numeric cells within
 /// `tol` (empty cells must match), text cells equal; timing columns skipped. Returns the
