@@ -87,10 +87,16 @@ class Proc:
 
 @pytest.fixture(scope="session")
 def binaries():
-    """Builds `controller` and `plant` (release) once; returns their directory."""
+    """Builds the release binaries once; returns their directory.
+
+    The very build `testkit::build_once` makes under the README's test command (the bridge's
+    `zenoh` feature included): after the Rust tests it finds everything built. Another package
+    or feature set here would recompile much of the workspace (about two minutes)."""
     cargo = os.environ.get("CARGO", "cargo")
-    out = subprocess.run([cargo, "build", "--release", "-p", "controller", "-p", "plant",
-                          "--bin", "controller", "--bin", "plant"], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run([cargo, "build", "--release", "-p", "controller", "-p", "plant", "-p", "rehearse",
+                          "-p", "recorder", "--bin", "controller", "--bin", "plant", "--bin", "rehearse",
+                          "--bin", "recorder", "-p", "bridge", "--features", "bridge/zenoh"],
+                         cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, f"cargo build failed:\n{out.stderr[-4000:]}"
     return bin_dir()
 
