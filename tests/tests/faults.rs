@@ -114,13 +114,12 @@ fn controller_crash_kill_9_the_plant_goes_safe_and_a_restarted_controller_resume
     let plant = plant_rows(&dir.join("plant/plant.csv"));
     let runs = &f["plant"][0]["controller_runs"];
     let (id1, id2) = (runs[0]["controller_run_id"].as_str().unwrap(), runs[1]["controller_run_id"].as_str().unwrap());
-    // written one way: the CSV column holds the JSON's string
-    let csv_id = |id: &str| id.to_string();
+    // ids are written one way: the CSV column holds the JSON's string
     let (run_col, torque_col, t_col) = (plant.col("controller_run"), plant.col("torque"), plant.col("t"));
-    let applied1: Vec<&Vec<String>> = plant.rows.iter().filter(|r| r[run_col] == csv_id(id1) && r[torque_col] == "ok").collect();
+    let applied1: Vec<&Vec<String>> = plant.rows.iter().filter(|r| r[run_col] == id1 && r[torque_col] == "ok").collect();
     let answered1 = u64_at(runs, "/0/answered");
     assert_eq!(applied1.len() as u64, answered1, "plant.csv and the plant's summary agree");
-    assert_eq!(plant.rows.iter().filter(|r| r[run_col] == csv_id(id2) && r[torque_col] == "ok").count() as u64, u64_at(runs, "/1/answered"));
+    assert_eq!(plant.rows.iter().filter(|r| r[run_col] == id2 && r[torque_col] == "ok").count() as u64, u64_at(runs, "/1/answered"));
     // every answer the plant applied from controller #1 is a row of its trajectory (same t);
     // the controller wrote at most one row the plant did not apply before the kill, plus any
     // answer that came too late
