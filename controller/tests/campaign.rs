@@ -78,6 +78,12 @@ fn every_row_is_what_offline_gives_for_that_case() {
         same("fallback_steps", &s["fallback_steps"]);
         same("no_gain_steps", &s["no_gain_steps"]);
         same("clamped_steps", &s["clamped_steps"]);
+        let a = &s["assurance"];
+        same("beta_hat", &a["beta"]["estimate"]);
+        same("alpha_hat", &a["alpha"]["estimate"]);
+        same("assurance_checked_steps", &a["checked_steps"]);
+        same("outside_design_events", &a["outside_design_events"]);
+        same("first_detection_step", &a["first_detection_step"]);
         let c = &s["status_counts"];
         let failed = ["budget_exceeded", "solver_failure", "verification_failed"].iter().map(|k| c[k].as_u64().unwrap()).sum::<u64>();
         assert_eq!(cell(&csv, row, "failed_steps"), failed.to_string());
@@ -144,7 +150,22 @@ fn inside_the_design_polytope_every_run_settles_within_the_bound_and_outside_tra
     assert!(inside_rows.iter().all(|&r| cell(&g, r, "settled") == "1"));
     let lost: Vec<usize> = (0..9).filter(|&r| cell(&g, r, "settled") == "0").collect();
     assert!(!lost.is_empty() && lost.iter().all(|r| !inside_rows.contains(r)), "lost {lost:?}");
+    // the run-time assurance: no alarm inside; at half the mass (beta twice the design's
+    // largest) it is raised, and its estimate is the plant's beta
+    for r in 0..9 {
+        assert!(num(&g, r, "assurance_checked_steps") > 0.0, "row {r} was never checked");
+        let raised = num(&g, r, "outside_design_events") > 0.0;
+        if inside_rows.contains(&r) {
+            assert!(!raised, "row {r}: outside_design raised inside the design polytope");
+        } else if num(&g, r, "effective_mass_scale") == 0.5 {
+            assert!(raised && !cell(&g, r, "first_detection_step").is_empty(), "row {r}: half the mass not detected");
+            let (beta, beta_hat) = (num(&g, r, "beta"), num(&g, r, "beta_hat"));
+            assert!((beta_hat - beta).abs() < 0.05 * beta, "row {r}: beta_hat {beta_hat} vs beta {beta}");
+        }
+    }
     let s = read_json(&grid.join("campaign.json"));
+    assert_eq!(s["inside"]["outside_design_detected"], 0);
+    assert!(s["outside"]["outside_design_detected"].as_u64().unwrap() >= 3);
     assert!(s["outside"]["share_settled"].as_f64().unwrap() < 1.0);
     for f in ["margin_map.png", "settle_ecdf.png", "worst_position_error.png", "worst_xy.png"] {
         assert!(std::fs::metadata(grid.join(f)).unwrap().len() > 1000, "{f}");

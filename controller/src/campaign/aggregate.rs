@@ -15,7 +15,8 @@ use crate::records::TrackingSummary;
 pub const CAMPAIGN_CSV_HEADER: &str = "run,mass_scale,inertia_scale,wheel_radius_scale,half_axle_scale,\
 dx0,dy0,dphi0,dv0,domega0,input_delay_periods,effective_mass_scale,effective_inertia_scale,beta,alpha,\
 inside_design_polytope,settled,settle_time_s,max_input_norm,input_bound_held,final_position_error_m,\
-max_position_error_m,max_position_error_last_5s_m,infeasible_steps,failed_steps,fallback_steps,no_gain_steps,clamped_steps";
+max_position_error_m,max_position_error_last_5s_m,infeasible_steps,failed_steps,fallback_steps,no_gain_steps,clamped_steps,\
+beta_hat,alpha_hat,assurance_checked_steps,outside_design_events,first_detection_step";
 
 /// The columns of `solver_times.csv` (wall-clock figures: not reproducible bit for bit).
 pub const SOLVER_TIMES_CSV_HEADER: &str = "run,solve_ms_p50,solve_ms_p99,solve_ms_max";
@@ -43,6 +44,15 @@ pub struct RunResult {
     pub fallback_steps: usize,
     pub no_gain_steps: usize,
     pub clamped_steps: usize,
+    /// The run-time assurance's parameter estimates at the end of the run (docs/assurance.md;
+    /// empty before the estimator has enough excitation).
+    pub beta_hat: Option<f64>,
+    pub alpha_hat: Option<f64>,
+    /// Transitions the monitor checked: 0 means it never judged this run.
+    pub assurance_checked_steps: u64,
+    /// `outside_design` events raised, and the step of the first.
+    pub outside_design_events: u64,
+    pub first_detection_step: Option<u64>,
     #[serde(skip)]
     pub solve_ms: Percentiles,
 }
@@ -85,6 +95,7 @@ impl DesignPolytope {
 /// Folds one run's tracking summary into its row.
 pub fn run_result(case: Case, gains: (f64, f64), polytope: &DesignPolytope, criteria: &Criteria, s: &TrackingSummary, max_position_error_m: f64) -> RunResult {
     let c = &s.status_counts;
+    let a = s.assurance.as_ref();
     RunResult {
         case,
         beta: gains.0,
@@ -102,6 +113,11 @@ pub fn run_result(case: Case, gains: (f64, f64), polytope: &DesignPolytope, crit
         fallback_steps: s.fallback_steps,
         no_gain_steps: s.no_gain_steps,
         clamped_steps: s.clamped_steps,
+        beta_hat: a.and_then(|a| a.beta.estimate),
+        alpha_hat: a.and_then(|a| a.alpha.estimate),
+        assurance_checked_steps: a.map_or(0, |a| a.checked_steps),
+        outside_design_events: a.map_or(0, |a| a.outside_design_events),
+        first_detection_step: a.and_then(|a| a.first_detection_step),
         solve_ms: s.solve_time_ms,
     }
 }
@@ -111,9 +127,10 @@ pub fn csv_row(r: &RunResult) -> String {
     let c = &r.case;
     let (m, i) = c.effective_scales();
     let o = &c.initial_offset;
-    let settle = r.settle_time_s.map_or(String::new(), |t| t.to_string());
+    let blank = |v: Option<String>| v.unwrap_or_default();
+    let settle = blank(r.settle_time_s.map(|t| t.to_string()));
     format!(
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
         c.run,
         c.mass_scale,
         c.inertia_scale,
@@ -141,7 +158,12 @@ pub fn csv_row(r: &RunResult) -> String {
         r.failed_steps,
         r.fallback_steps,
         r.no_gain_steps,
-        r.clamped_steps
+        r.clamped_steps,
+        blank(r.beta_hat.map(|v| v.to_string())),
+        blank(r.alpha_hat.map(|v| v.to_string())),
+        r.assurance_checked_steps,
+        r.outside_design_events,
+        blank(r.first_detection_step.map(|v| v.to_string()))
     )
 }
 
@@ -162,6 +184,9 @@ pub struct GroupSummary {
     /// Over the runs that settled at all.
     pub settle_time_s: Option<Percentiles>,
     pub worst_final_position_error_m: Option<f64>,
+    /// Runs in which the run-time assurance raised `outside_design`: false alarms inside the
+    /// design polytope, detections outside it.
+    pub outside_design_detected: usize,
 }
 
 fn group<'a>(runs: impl Iterator<Item = &'a RunResult>) -> GroupSummary {
@@ -178,6 +203,7 @@ fn group<'a>(runs: impl Iterator<Item = &'a RunResult>) -> GroupSummary {
         max_input_norm: fold_max(|r| r.max_input_norm),
         settle_time_s: (!times.is_empty()).then(|| Percentiles::of(&times)),
         worst_final_position_error_m: fold_max(|r| r.final_position_error_m),
+        outside_design_detected: runs.iter().filter(|r| r.outside_design_events > 0).count(),
     }
 }
 
@@ -251,6 +277,11 @@ mod tests {
             fallback_steps: 0,
             no_gain_steps: 0,
             clamped_steps: 0,
+            beta_hat: None,
+            alpha_hat: None,
+            assurance_checked_steps: 0,
+            outside_design_events: u64::from(!inside),
+            first_detection_step: (!inside).then_some(12),
             solve_ms: Percentiles::of(&[1.0]),
         }
     }
@@ -275,6 +306,7 @@ mod tests {
         assert!(o.inside_claim_holds);
         assert_eq!(o.outside.settle_time_s.unwrap().max, 15.0);
         assert_eq!(o.outside.share_settled, Some(0.0));
+        assert_eq!((o.inside.outside_design_detected, o.outside.outside_design_detected), (0, 2));
         let mut bad = rs.clone();
         bad[1].max_input_norm = 4.5;
         bad[1].input_bound_held = false;
@@ -298,6 +330,9 @@ mod tests {
         assert_eq!(row.trim_end().split(',').count(), cols);
         let settle_col = CAMPAIGN_CSV_HEADER.split(',').position(|c| c == "settle_time_s").unwrap();
         assert_eq!(row.trim_end().split(',').nth(settle_col), Some(""));
+        let col = |name: &str| CAMPAIGN_CSV_HEADER.split(',').position(|c| c == name).unwrap();
+        let cells: Vec<&str> = row.trim_end().split(',').collect();
+        assert_eq!((cells[col("beta_hat")], cells[col("outside_design_events")], cells[col("first_detection_step")]), ("", "1", "12"));
         assert_eq!(solver_times_row(&result(4, false, None, 1.0)).split(',').count(), SOLVER_TIMES_CSV_HEADER.split(',').count());
     }
 }

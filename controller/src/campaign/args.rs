@@ -218,18 +218,20 @@ pub fn command(args: CampaignArgs) -> ExitCode {
         Ok((plan, (outcome, timing))) => {
             let share = |s: Option<f64>| s.map_or("-".into(), |v| format!("{:.1} %", 100.0 * v));
             println!(
-                "inside the design polytope: {} runs, settled by {} s: {} ({}), ||u|| <= u_max: {}",
+                "inside the design polytope: {} runs, settled by {} s: {} ({}), ||u|| <= u_max: {}, outside_design raised: {}",
                 outcome.inside.runs,
                 plan.criteria.settle_by_s,
                 outcome.inside.settled,
                 share(outcome.inside.share_settled),
-                outcome.inside.input_bound_held
+                outcome.inside.input_bound_held,
+                outcome.inside.outside_design_detected
             );
             println!(
-                "outside: {} runs, settled: {} ({})",
+                "outside: {} runs, settled: {} ({}), outside_design raised: {}",
                 outcome.outside.runs,
                 outcome.outside.settled,
-                share(outcome.outside.share_settled)
+                share(outcome.outside.share_settled),
+                outcome.outside.outside_design_detected
             );
             println!("{} runs in {:.1} s on {} thread(s); wrote {}/campaign.csv, campaign.json, figures", outcome.runs, timing.wall_s, timing.threads, plan.out.display());
             ExitCode::SUCCESS

@@ -54,7 +54,7 @@ pub fn draw(plan: &Plan, out: &runtime::files::OutDir, results: &[RunResult], wo
         .map(|r| {
             // the scales the dynamics see (r and l folded in): the polytope's box is drawn in them
             let (x, y) = r.case.effective_scales();
-            MapPoint { x, y, value: r.settled.then_some(r.settle_time_s).flatten() }
+            MapPoint { x, y, value: r.settled.then_some(r.settle_time_s).flatten(), marked: r.outside_design_events > 0 }
         })
         .collect();
     let value_label = "settle time (s)".to_string();
@@ -68,6 +68,7 @@ pub fn draw(plan: &Plan, out: &runtime::files::OutDir, results: &[RunResult], wo
         missing_label: &missing_label,
         region: Some((u.mass_scale[0], u.mass_scale[1], u.inertia_scale[0], u.inertia_scale[1])),
         region_label: "design polytope",
+        marked_label: "outside_design raised (run-time assurance)",
     };
     scatter_map(&out.join("margin_map.png"), &spec, &points).map_err(fig)?;
 

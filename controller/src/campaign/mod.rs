@@ -20,7 +20,8 @@ use serde::Serialize;
 use shared::config::{Config, PlantCase};
 use shared::records::Percentiles;
 
-use crate::offline::{simulate_case, LawChoice};
+use crate::assurance::AssuranceMonitor;
+use crate::offline::{simulate_monitored, LawChoice};
 use crate::records::{RunLabels, StepRecord, TrackingSummary};
 use aggregate::{Criteria, DesignPolytope, Outcome, RunResult};
 use sample::{Case, Sampling, Space};
@@ -122,7 +123,8 @@ pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>),
     if plan.noise_sigma.iter().any(|s| *s > 0.0) || case.input_delay_periods > 0 {
         law = Box::new(channel::Channel::new(law, plan.noise_sigma, sample::noise_rng(plan.seed, case.run), case.input_delay_periods));
     }
-    let records = simulate_case(&config, law.as_mut(), &plant, |_| Ok(()), |_, _| {}, None)
+    let mut monitor = AssuranceMonitor::new(&config);
+    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, |_| Ok(()), |_, _| {}, None)
         .map_err(|e| CampaignError::Io { path: plan.out.clone(), source: e })?;
     let labels = RunLabels {
         law: plan.law.law.name(),
@@ -134,7 +136,8 @@ pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>),
         inertia_scale: plant.inertia_scale,
         infeasibility_reason: None,
     };
-    let summary = TrackingSummary::from_records(labels, &records, None);
+    let mut summary = TrackingSummary::from_records(labels, &records, None);
+    summary.assurance = Some(monitor.summary());
     let worst = records.iter().map(StepRecord::position_error).fold(0.0, f64::max);
     let gains = config.nominal().with_scales(plant.mass_scale, plant.inertia_scale).gains();
     let result = aggregate::run_result(*case, (gains.beta, gains.alpha), &plan.polytope(), &plan.criteria, &summary, worst);

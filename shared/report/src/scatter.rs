@@ -10,6 +10,8 @@ pub struct MapPoint {
     pub x: f64,
     pub y: f64,
     pub value: Option<f64>,
+    /// Ringed in black (with [`MapSpec::marked_label`] in the legend).
+    pub marked: bool,
 }
 
 /// What a map shows besides its points.
@@ -23,6 +25,8 @@ pub struct MapSpec<'a> {
     /// Rectangle to outline: (x0, x1, y0, y1).
     pub region: Option<(f64, f64, f64, f64)>,
     pub region_label: &'a str,
+    /// Legend text of the ringed points.
+    pub marked_label: &'a str,
 }
 
 /// A perceptually ordered ramp (dark blue, teal, green, yellow) at s in [0, 1].
@@ -79,6 +83,13 @@ pub fn scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Resu
         .map_err(|x| e(&x))?
         .label(spec.missing_label)
         .legend(move |(x, y)| Cross::new((x + 10, y), 5, ShapeStyle::from(&missing).stroke_width(2)));
+    if points.iter().any(|p| p.marked) {
+        chart
+            .draw_series(points.iter().filter(|p| p.marked).map(|p| Circle::new((p.x, p.y), 8, ShapeStyle::from(&BLACK).stroke_width(2))))
+            .map_err(|x| e(&x))?
+            .label(spec.marked_label)
+            .legend(|(x, y)| Circle::new((x + 10, y), 8, ShapeStyle::from(&BLACK).stroke_width(2)));
+    }
     if let Some((rx0, rx1, ry0, ry1)) = spec.region {
         let outline = vec![(rx0, ry0), (rx1, ry0), (rx1, ry1), (rx0, ry1), (rx0, ry0)];
         chart
