@@ -75,9 +75,11 @@ fn data_rows(path: &Path) -> usize {
     std::fs::read(path).map_or(0, |b| b.iter().filter(|c| **c == b'\n').count().saturating_sub(1))
 }
 
+/// A rehearsal with the IPM (clarabel takes 90 ms a step here; what is recorded does not
+/// depend on the solver).
 fn rehearse_cmd(out: &Path, prefix: &str, extra: &[&str]) -> Command {
     let mut c = command("rehearse");
-    c.args(["--no-plots", "--prefix", prefix, "--out"]).arg(out).args(extra);
+    c.args(["--no-plots", "--solver", "ipm", "--prefix", prefix, "--out"]).arg(out).args(extra);
     c
 }
 
@@ -171,19 +173,21 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     // replay: same build, same solver, tolerance 0: bit for bit
     let config = dir.join("run/config.toml");
     let config = config.to_str().unwrap();
-    let (o, r) = replay(&file, &["--config", config], &dir.join("same.json"));
+    let (o, r) = replay(&file, &["--config", config, "--solver", "ipm"], &dir.join("same.json"));
     expect_success("replay (same solver)", &o);
     assert_eq!((r["compared"].as_u64(), r["differing"].as_u64(), r["max_abs_du"].as_f64()), (Some(200), Some(0), Some(0.0)), "{r}");
     assert_eq!(r["first_difference"], Value::Null);
 
-    // another solver: differs at tolerance 0, agrees above its difference
-    let (o, r) = replay(&file, &["--config", config, "--solver", "ipm"], &dir.join("ipm.json"));
-    expect_exit("replay (ipm, tolerance 0)", &o, 1, &[]);
+    // another law: a 1 us solve budget no solve meets (the fallback gain answers), so it
+    // differs at tolerance 0 and agrees above its difference
+    let other = ["--config", config, "--solver", "ipm", "--solve-budget-ms", "0.001"];
+    let (o, r) = replay(&file, &other, &dir.join("budget.json"));
+    expect_exit("replay (1 us budget, tolerance 0)", &o, 1, &[]);
     let du = r["max_abs_du"].as_f64().unwrap();
     assert!(du > 0.0 && r["differing"].as_u64() > Some(0) && r["first_difference"]["seq"].is_u64(), "{r}");
     let tol = format!("{:e}", du * 1.01);
-    let (o, r) = replay(&file, &["--config", config, "--solver", "ipm", "--tolerance", &tol], &dir.join("ipm-tol.json"));
-    expect_success("replay (ipm, tolerance above the difference)", &o);
+    let (o, r) = replay(&file, &[&other[..], &["--tolerance", &tol]].concat(), &dir.join("budget-tol.json"));
+    expect_success("replay (1 us budget, tolerance above the difference)", &o);
     assert_eq!(r["differing"], 0);
 
     // bad input: a configuration that differs (named), a file that is not MCAP
@@ -246,7 +250,8 @@ fn a_recorder_killed_mid_run_leaves_a_readable_file_and_the_loop_undisturbed() {
     let prefix = unique_prefix("reckill");
     let file = dir.join("cut.mcap");
     let recorder = start_recorder(&dir, &prefix, &["--out", file.to_str().unwrap(), "--flush-ms", "20"]);
-    let rehearsal = Proc::spawn("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &[]));
+    // 600 lockstep steps (about a second with the IPM): the kill at 60 lands mid-run
+    let rehearsal = Proc::spawn("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--duration", "60"]));
     // kill it once the loop is well under way (the plant has logged 60 periods)
     let plant_csv = dir.join("run/plant/plant.csv");
     let start = Instant::now();
@@ -268,7 +273,7 @@ fn a_recorder_killed_mid_run_leaves_a_readable_file_and_the_loop_undisturbed() {
         assert_eq!(s["fields"]["seq"], k as u64, "the states read back are the run's first ones, in order");
     }
     // and the project's own reader replays what is there
-    let (o, r) = replay(&file, &["--config", dir.join("run/config.toml").to_str().unwrap()], &dir.join("r.json"));
+    let (o, r) = replay(&file, &["--config", dir.join("run/config.toml").to_str().unwrap(), "--solver", "ipm"], &dir.join("r.json"));
     expect_success("replay of a cut file", &o);
     assert!(r["truncated"].is_string() && r["compared"].as_u64() > Some(0), "{r}");
     assert_eq!(r["differing"], 0);
