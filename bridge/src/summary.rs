@@ -139,7 +139,7 @@ pub fn path(dir: &Path) -> PathBuf {
 
 /// The summary as written to the file.
 pub fn render(s: &BridgeSummary) -> String {
-    serde_json::to_string_pretty(&shared::records::Versioned::new(s)).expect("the summary is plain data") + "\n"
+    shared::records::json_text(s).expect("the summary is plain data")
 }
 
 /// Writes `dir/bridge_summary.json` atomically (temporary file, then rename).

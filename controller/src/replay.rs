@@ -196,7 +196,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
         } else {
             report.differing += 1;
             if report.first_difference.is_none() {
-                report.first_difference = Some(Difference { plant_run_id: format!("{:#018x}", s.plant_run_id), seq: s.seq, recorded_u: t.u, replayed_u: replayed });
+                report.first_difference = Some(Difference { plant_run_id: shared::records::RunIdHex(s.plant_run_id).to_string(), seq: s.seq, recorded_u: t.u, replayed_u: replayed });
             }
         }
     }

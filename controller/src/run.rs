@@ -636,7 +636,7 @@ impl<'a> Session<'a> {
     /// after the writer has finished (so no late checkpoint replaces it).
     fn write(&mut self, end: Option<RunEnd>) -> Result<(), RunError> {
         let summary = self.summary(end);
-        let text = serde_json::to_string_pretty(&shared::records::Versioned::new(&summary)).map_err(|e| RunError::Io(e.to_string()))? + "\n";
+        let text = shared::records::json_text(&summary).map_err(|e| RunError::Io(e.to_string()))?;
         let path = self.out.join("summary.json");
         let io = |p: &std::path::Path, e: std::io::Error| RunError::Io(format!("{}: {e}", p.display()));
         if end.is_none() {

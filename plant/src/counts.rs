@@ -39,7 +39,7 @@ pub struct Counters {
 }
 
 fn hex<S: Serializer>(v: &u64, s: S) -> Result<S::Ok, S::Error> {
-    s.collect_str(&format_args!("{v:#018x}"))
+    shared::records::RunIdHex(*v).serialize(s)
 }
 
 /// Answers received from one controller run.

@@ -216,7 +216,7 @@ fn format_row(w: &mut impl Write, r: &StepRow) -> io::Result<()> {
     }
     write!(w, "{},{},", u8::from(r.safe_state), r.fault.map_or("", fault_name))?;
     if let Some(id) = r.controller_run {
-        write!(w, "{id:#018x}")?;
+        write!(w, "{}", shared::records::RunIdHex(id))?;
     }
     // the same flag word and verdict by name, for a reader without the contract at hand
     write!(w, ",")?;

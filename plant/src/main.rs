@@ -277,7 +277,7 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
             WaitMode::SpinThenBlock { spin_us } => format!("spin {spin_us} us"),
         },
         prefix: cli.prefix.clone(),
-        plant_run_id: format!("{run_id:#018x}"),
+        plant_run_id: shared::records::RunIdHex(run_id).to_string(),
         mass_scale: cli.mass_scale,
         inertia_scale: cli.inertia_scale,
         period_s: config.simulation.period_s,

@@ -176,7 +176,7 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
 
 /// The text of `summary.json`.
 pub fn summary_json(s: &PlantSummary) -> Result<String, String> {
-    serde_json::to_string_pretty(&shared::records::Versioned::new(s)).map(|t| t + "\n").map_err(|e| e.to_string())
+    shared::records::json_text(s).map_err(|e| e.to_string())
 }
 
 /// Writes `DIR/summary.json` atomically.

@@ -56,7 +56,7 @@ fn floats(v: &[f64]) -> Value {
 }
 
 fn run_id(v: u64) -> Value {
-    json!(format!("{v:#018x}"))
+    json!(shared::records::RunIdHex(v).to_string())
 }
 
 /// The JSON message of a state sample.

@@ -270,7 +270,7 @@ impl Outputs {
             Observed::State(s) => {
                 if !self.runs_seen.contains(&s.plant_run_id) {
                     self.runs_seen.push(s.plant_run_id);
-                    eprintln!("recorder: plant run {:#018x} (seq {})", s.plant_run_id, s.seq);
+                    eprintln!("recorder: plant run {} (seq {})", shared::records::RunIdHex(s.plant_run_id), s.seq);
                 }
                 self.state_rate.observe(s.plant_run_id, s.seq, s.send_mono_ns, recv_ns);
                 (&self.names.state, self.echo.then(|| state_json(s)))

@@ -35,6 +35,28 @@ impl<'a, T: Serialize> Versioned<'a, T> {
     }
 }
 
+/// A record's file text: `schema_version` first, pretty-printed, ending in a newline.
+pub fn json_text<T: Serialize>(record: &T) -> serde_json::Result<String> {
+    serde_json::to_string_pretty(&Versioned::new(record)).map(|t| t + "\n")
+}
+
+/// A run id as every record writes it (CSV cells, JSON strings, messages): `0x` and 16 hex
+/// digits. Formatting it does not allocate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunIdHex(pub u64);
+
+impl std::fmt::Display for RunIdHex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:#018x}", self.0)
+    }
+}
+
+impl Serialize for RunIdHex {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
 /// Position error at which the robot counts as settled (m).
 pub const SETTLE_THRESHOLD_M: f64 = 0.05;
 
@@ -72,5 +94,12 @@ mod tests {
         }
         let text = serde_json::to_string(&Versioned::new(&R { end: "completed", n: 3 })).unwrap();
         assert_eq!(text, r#"{"schema_version":1,"end":"completed","n":3}"#);
+        assert_eq!(json_text(&R { end: "x", n: 1 }).unwrap(), "{\n  \"schema_version\": 1,\n  \"end\": \"x\",\n  \"n\": 1\n}\n");
+    }
+
+    #[test]
+    fn run_ids_are_0x_and_sixteen_hex_digits() {
+        assert_eq!(RunIdHex(0xab).to_string(), "0x00000000000000ab");
+        assert_eq!(serde_json::to_string(&RunIdHex(u64::MAX)).unwrap(), "\"0xffffffffffffffff\"");
     }
 }

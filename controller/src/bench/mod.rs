@@ -664,7 +664,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
         ipm_phases_us,
         ipm_kernels_ns,
     };
-    let text = serde_json::to_string_pretty(&shared::records::Versioned::new(&report)).map_err(|e| e.to_string())? + "\n";
+    let text = shared::records::json_text(&report).map_err(|e| e.to_string())?;
     std::fs::write(opts.out.join("bench.json"), text).map_err(|e| format!("bench.json: {e}"))?;
     std::fs::write(opts.out.join("bench.txt"), table_text(&report)).map_err(|e| format!("bench.txt: {e}"))?;
     Ok(report)
