@@ -25,19 +25,28 @@ struct Reference {
     case: Value,
 }
 
-/// `controller offline --duration 5` of [`CASE`], once.
+/// `controller offline --duration 5` of [`CASE`] with the default solver, once.
 fn offline() -> &'static Reference {
     static REF: OnceLock<Reference> = OnceLock::new();
-    REF.get_or_init(|| {
-        let dir = TempDir::new("offline");
-        let mut c = command("controller");
-        c.args(["offline", "--duration", "5"]).args(CASE).arg("--out").arg(dir.path());
-        expect_success("controller offline", &run("controller offline", c));
-        let trajectory = Csv::read(&dir.join("m1.250_i1.250/trajectory.csv"));
-        assert_eq!(trajectory.rows.len(), REFERENCE_STEPS);
-        let case = read_json(&dir.join("summary.json"))["cases"][0].clone();
-        Reference { trajectory, case }
-    })
+    REF.get_or_init(|| offline_with(&[]))
+}
+
+/// The same with the IPM (about 1 ms a step, clarabel about 90 ms): for the tests whose
+/// property (start order, prefixes) does not depend on the solver.
+fn offline_ipm() -> &'static Reference {
+    static REF: OnceLock<Reference> = OnceLock::new();
+    REF.get_or_init(|| offline_with(&["--solver", "ipm"]))
+}
+
+fn offline_with(args: &[&str]) -> Reference {
+    let dir = TempDir::new("offline");
+    let mut c = command("controller");
+    c.args(["offline", "--duration", "5"]).args(args).args(CASE).arg("--out").arg(dir.path());
+    expect_success("controller offline", &run("controller offline", c));
+    let trajectory = Csv::read(&dir.join("m1.250_i1.250/trajectory.csv"));
+    assert_eq!(trajectory.rows.len(), REFERENCE_STEPS);
+    let case = read_json(&dir.join("summary.json"))["cases"][0].clone();
+    Reference { trajectory, case }
 }
 
 /// A rehearse command writing to `dir` with a fresh prefix. Returns it and the prefix.
@@ -59,9 +68,13 @@ fn assert_no_leftovers(prefix: &str) {
 
 /// Checks a finished lockstep rehearsal against the offline run over `steps` rows.
 fn check_lockstep_run(dir: &Path, prefix: &str, steps: usize) -> f64 {
+    check_lockstep_against(offline(), dir, prefix, steps)
+}
+
+fn check_lockstep_against(reference: &Reference, dir: &Path, prefix: &str, steps: usize) -> f64 {
     let traj = Csv::read(&dir.join("trajectory.csv"));
     assert_eq!(traj.rows.len(), steps, "one row per answered state");
-    let max = compare_trajectories(&traj, &offline().trajectory, steps, EQUAL_TOL).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    let max = compare_trajectories(&traj, &reference.trajectory, steps, EQUAL_TOL).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
 
     let s = read_json(&dir.join("summary.json"));
     assert_eq!(s["mode"], "lockstep");
@@ -193,13 +206,13 @@ fn check_hgrm(file: &Path, stats: &Value) {
 
 #[test]
 fn start_order_does_not_matter() {
-    offline();
+    let reference = offline_ipm();
     let steps = 20;
     let runs: Vec<_> = ["plant-first", "controller-first"]
         .into_iter()
         .map(|order| {
             let dir = TempDir::new(order);
-            let (mut c, prefix) = rehearse(&dir, &["--duration", "2", "--no-plots", "--start", order, "--start-delay-ms", "800"]);
+            let (mut c, prefix) = rehearse(&dir, &["--solver", "ipm", "--duration", "2", "--no-plots", "--start", order, "--start-delay-ms", "800"]);
             c.args(CASE);
             (order, dir, prefix, Proc::spawn(order, c))
         })
@@ -207,19 +220,19 @@ fn start_order_does_not_matter() {
     for (order, dir, prefix, p) in runs {
         let out = p.finish();
         expect_success(order, &out);
-        check_lockstep_run(dir.path(), &prefix, steps);
+        check_lockstep_against(reference, dir.path(), &prefix, steps);
     }
 }
 
 #[test]
 fn parallel_runs_with_different_prefixes_do_not_interfere() {
-    offline();
+    let reference = offline_ipm();
     let steps = 30;
     // started together; each must equal the offline run and see only its own peer
     let runs: Vec<_> = (0..2)
         .map(|i| {
             let dir = TempDir::new("par");
-            let (mut c, prefix) = rehearse(&dir, &["--duration", "3", "--no-plots"]);
+            let (mut c, prefix) = rehearse(&dir, &["--solver", "ipm", "--duration", "3", "--no-plots"]);
             c.args(CASE);
             (dir, prefix, Proc::spawn(&format!("rehearse #{i}"), c))
         })
@@ -229,7 +242,7 @@ fn parallel_runs_with_different_prefixes_do_not_interfere() {
     for (dir, prefix, p) in runs {
         let out = p.finish();
         expect_success("rehearse", &out);
-        check_lockstep_run(dir.path(), &prefix, steps);
+        check_lockstep_against(reference, dir.path(), &prefix, steps);
     }
 }
 
