@@ -122,6 +122,9 @@ struct OfflineArgs {
     /// With --gain-update async: run this many times faster than real time.
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
+    /// No live status (otherwise a bar on a terminal, a line every 5 s and per case elsewhere).
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -245,6 +248,9 @@ struct BenchArgs {
     /// Skip the two-process round-trip measurement.
     #[arg(long)]
     skip_round_trip: bool,
+    /// No phase lines or live status (otherwise a bar on a terminal, a line every 5 s elsewhere).
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -254,6 +260,9 @@ struct TableArgs {
     /// Where to write the table (JSON).
     #[arg(long, default_value = "out/table.json")]
     out: PathBuf,
+    /// No live status (otherwise a bar on a terminal, a line every 5 s and at the end elsewhere).
+    #[arg(long)]
+    quiet: bool,
 }
 
 
@@ -368,6 +377,7 @@ fn bench(args: BenchArgs) -> ExitCode {
         round_trips: args.round_trips,
         skip_round_trip: args.skip_round_trip,
         exe,
+        display: report::progress::Display::for_stderr(args.quiet),
     };
     match controller::bench::run_bench(&config, &opts) {
         Ok(report) => {
@@ -428,7 +438,11 @@ fn build_table(args: TableArgs) -> ExitCode {
         }
     };
     let spec = controller::law::model_spec(&config, config.controller.formulation, config.controller.vertices);
-    let table = match controller::table::EllipsoidTable::build_for_config(&config, &spec) {
+    let levels = controller::table::TableOptions::from_config(&config, spec.formulation).levels;
+    let meter = report::progress::Meter::new("controller table", "levels", levels as u64, report::progress::Display::for_stderr(args.quiet));
+    let built = controller::table::EllipsoidTable::build_for_config_reporting(&config, &spec, &mut |done, _| meter.set(done as u64, || "solving and nesting the ellipsoids".into()));
+    meter.finish("verified");
+    let table = match built {
         Ok(t) => t,
         Err(e) => {
             eprintln!("controller table: {e}");
@@ -529,7 +543,7 @@ fn offline(args: OfflineArgs) -> ExitCode {
         pace,
         cases: config.simulation.cases.clone(),
         out: args.out.clone(),
-        progress: true,
+        display: report::progress::Display::for_stderr(args.quiet),
     };
     eprintln!(
         "controller offline: {} reference, {}, {} case(s), T = {} s, {} s -> {}",

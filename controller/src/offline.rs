@@ -1,7 +1,7 @@
 //! `controller offline`: the paper's Section 4 in one process, one run per plant case.
 
 use std::fs;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -104,7 +104,8 @@ pub struct OfflineRun {
     pub pace: Option<std::time::Duration>,
     pub cases: Vec<PlantCase>,
     pub out: PathBuf,
-    pub progress: bool,
+    /// Live status of each case (`--quiet`: none).
+    pub display: report::progress::Display,
 }
 
 /// Name of a case's output directory.
@@ -176,8 +177,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
     fs::create_dir_all(&run.out).map_err(|e| format!("--out {}: {e}", run.out.display()))?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
-    let tty = run.progress && std::io::stderr().is_terminal();
-    for case in &run.cases {
+    for (i, case) in run.cases.iter().enumerate() {
         let name = case_name(case);
         let dir = run.out.join(&name);
         fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
@@ -188,23 +188,19 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
         let mut controller = run.law.make(config, None)?;
         let label = format!("{}, mass x{}, inertia x{}", run.law.label(), case.mass_scale, case.inertia_scale);
         let mut monitor = AssuranceMonitor::new(config);
+        let meter = report::progress::Meter::new("controller offline", "steps", config.simulation.steps() as u64, run.display);
+        let case_label = format!("case {}/{}: {label}", i + 1, run.cases.len());
         let records = simulate_monitored(
             config,
             controller.as_mut(),
             &mut monitor,
             case,
             |r| write_row(&mut csv, r),
-            |k, n| {
-                if tty && (k % 10 == 0 || k == n) {
-                    eprint!("\r  {label}: step {k}/{n}   ");
-                }
-            },
+            |k, _| meter.set(k as u64, || case_label.clone()),
             run.pace,
         )
         .map_err(|e| format!("{}: {e}", csv_path.display()))?;
-        if tty {
-            eprintln!();
-        }
+        meter.finish(&case_label);
         csv.flush().map_err(|e| format!("{}: {e}", csv_path.display()))?;
         // The printed polytope's defect is structural: the same at every step.
         let reason = controller.structural_infeasibility();

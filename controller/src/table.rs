@@ -446,6 +446,11 @@ fn symmetrize(m: &Matrix5<f64>) -> Matrix5<f64> {
 impl EllipsoidTable {
     /// Solves the N level SDPs in order and verifies every entry.
     pub fn build(spec: &ModelSpec, reference: &TableReference, options: &TableOptions) -> Result<EllipsoidTable, TableError> {
+        Self::build_reporting(spec, reference, options, &mut |_, _| {})
+    }
+
+    /// [`Self::build`], telling `on_level(solved, levels)` after each level (live status).
+    pub fn build_reporting(spec: &ModelSpec, reference: &TableReference, options: &TableOptions, on_level: &mut dyn FnMut(usize, usize)) -> Result<EllipsoidTable, TableError> {
         let start = Instant::now();
         let model = Model::new(spec, reference, options)?;
         let mut solutions: Vec<(f64, LmiSolution)> = Vec::with_capacity(options.levels);
@@ -457,6 +462,7 @@ impl EllipsoidTable {
             let s2 = s * s;
             let sol = LmiSolution { q: symmetrize(&(scaled.q * s2)), y: scaled.y * s2, gamma: scaled.gamma * s2 };
             solutions.push((s, sol));
+            on_level(level + 1, options.levels);
         }
         let entries = check_entries(&model, options, &solutions)?;
         Ok(EllipsoidTable { key: SpecKey::of(spec), reference: *reference, options: options.clone(), entries, build_time: start.elapsed() })
@@ -465,8 +471,13 @@ impl EllipsoidTable {
     /// The table for a configuration: its reference (must have constant velocities) and
     /// [`TableOptions::from_config`]. What `controller table --out FILE` builds.
     pub fn build_for_config(config: &Config, spec: &ModelSpec) -> Result<EllipsoidTable, TableError> {
+        Self::build_for_config_reporting(config, spec, &mut |_, _| {})
+    }
+
+    /// [`Self::build_for_config`] with [`Self::build_reporting`]'s `on_level`.
+    pub fn build_for_config_reporting(config: &Config, spec: &ModelSpec, on_level: &mut dyn FnMut(usize, usize)) -> Result<EllipsoidTable, TableError> {
         let reference = config_reference(config)?;
-        EllipsoidTable::build(spec, &reference, &TableOptions::from_config(config, spec.formulation))
+        EllipsoidTable::build_reporting(spec, &reference, &TableOptions::from_config(config, spec.formulation), on_level)
     }
 
     /// [`load`](Self::load) against a configuration's spec and reference.

@@ -164,3 +164,39 @@ fn a_long_run_shows_its_status_every_few_seconds_off_a_terminal_and_quiet_shows_
     }
     assert!(!String::from_utf8_lossy(&outs[1].stderr).contains("rehearse: status"), "--quiet printed a status");
 }
+
+#[test]
+fn offline_and_table_show_their_status_off_a_terminal_and_quiet_shows_none() {
+    let dir = TempDir::new("work-status");
+    for quiet in [false, true] {
+        let tag = if quiet { "quiet" } else { "shown" };
+        let mut offline = command("controller");
+        offline.args(["offline", "--solver", "ipm", "--duration", "2", "--out"]).arg(dir.join(format!("offline-{tag}")));
+        let mut table = command("controller");
+        table.args(["table", "--out"]).arg(dir.join(format!("table-{tag}.json")));
+        if quiet {
+            offline.arg("--quiet");
+            table.arg("--quiet");
+        }
+        let (offline, table) = std::thread::scope(|s| {
+            let table = s.spawn(|| run("controller table", table));
+            (run("controller offline", offline), table.join().unwrap())
+        });
+        expect_success("controller offline", &offline);
+        expect_success("controller table", &table);
+        let (offline, table) = (String::from_utf8_lossy(&offline.stderr).into_owned(), String::from_utf8_lossy(&table.stderr).into_owned());
+        // off a terminal: a line every few seconds and one when each piece of work ends
+        let status = |text: &str, lead: &str| text.lines().filter(|l| l.starts_with(lead)).map(str::to_string).collect::<Vec<_>>();
+        let offline_lines = status(&offline, "controller offline: 20/20 steps, ");
+        let table_lines = status(&table, "controller table: ");
+        if quiet {
+            assert!(offline_lines.is_empty() && !table.contains(" levels, "), "--quiet printed a status:\n{offline}\n{table}");
+        } else {
+            assert_eq!(offline_lines.len(), 3, "one final line per case:\n{offline}");
+            for (i, l) in offline_lines.iter().enumerate() {
+                assert!(l.contains(" s elapsed; ") && l.contains(&format!("case {}/3", i + 1)), "{l}");
+            }
+            assert!(table_lines.iter().any(|l| l.contains(" levels, ") && l.contains(" s elapsed")), "{table}");
+        }
+    }
+}

@@ -46,6 +46,8 @@ pub struct BenchOptions {
     pub skip_round_trip: bool,
     /// This executable, started again as the echo peers.
     pub exe: PathBuf,
+    /// Phase lines and the online solves' live status (`--quiet`: none).
+    pub display: report::progress::Display,
 }
 
 #[derive(Serialize)]
@@ -281,8 +283,10 @@ fn time_solves(
     formulation: Formulation,
     vertices: VertexSet,
     solver: SolverKind,
+    display: report::progress::Display,
 ) -> (SolveFigures, Vec<Option<(f64, bool)>>) {
     let mut s = make_solver(solver);
+    let meter = report::progress::Meter::new("controller bench", "solves", problems.len() as u64, display);
     let (mut us, mut its, mut gammas) = (Vec::new(), Vec::new(), Vec::new());
     let (mut solved, mut infeasible, mut other) = (0, 0, 0);
     for data in problems {
@@ -297,7 +301,10 @@ fn time_solves(
         }
         // (gamma, the solver only reached its reduced "almost solved" accuracy)
         gammas.push(out.accepted.map(|a| (a.0.gamma, out.raw == RawStatus::AlmostSolved)));
+        // outside the timed solve
+        meter.set(us.len() as u64, || format!("{} / {} / {}: max so far {:.0} us", formulation.name(), vertices.name(), solver.name(), us.iter().copied().fold(0.0, f64::max)));
     }
+    meter.finish(&format!("{} / {} / {}", formulation.name(), vertices.name(), solver.name()));
     let p = Percentiles::of(&us);
     let it = Percentiles::of(&its);
     let figures = SolveFigures {
@@ -414,7 +421,6 @@ fn ipm_figures(
     warm_cold: &mut Vec<IpmStartFigures>,
     phases: &mut Vec<IpmPhaseFigures>,
 ) {
-    eprintln!("bench: ipm cold and warm starts, phases, on {} / {}", f.name(), v.name());
     warm_cold.push(ipm_start_figures(config, problems, f, v, "cold"));
     warm_cold.push(ipm_start_figures(config, problems, f, v, "warm"));
     if f == Formulation::ReferenceFrame && v == VertexSet::Independent {
@@ -425,7 +431,6 @@ fn ipm_figures(
 
 /// The IPM's dense kernels one by one.
 fn ipm_kernel_figures() -> Vec<KernelTiming> {
-    eprintln!("bench: ipm kernels");
     lmi::ipm::kernel_timings(20_000, 5).into_iter().map(|(kernel, ns)| KernelTiming { kernel, ns }).collect()
 }
 
@@ -554,7 +559,12 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
 
 pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, String> {
     std::fs::create_dir_all(&opts.out).map_err(|e| format!("--out {}: {e}", opts.out.display()))?;
-    eprintln!("bench: closed-loop states of the paper scenario (reference-frame/independent, ipm, nominal plant)");
+    let say = |line: std::fmt::Arguments| {
+        if opts.display != report::progress::Display::Quiet {
+            eprintln!("bench: {line}");
+        }
+    };
+    say(format_args!("closed-loop states of the paper scenario (reference-frame/independent, ipm, nominal plant)"));
     let mut states = closed_loop_states(config)?;
     states.truncate(opts.states.max(1));
     let mut online = Vec::new();
@@ -569,8 +579,8 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
             if solver == SolverKind::ClarabelRebuild && !(f == Formulation::ReferenceFrame && v == VertexSet::Independent) {
                 continue;
             }
-            eprintln!("bench: online solve {} / {} / {} on {} states", f.name(), v.name(), solver.name(), states.len());
-            let (fig, gammas) = time_solves(config, &problems, f, v, solver);
+            say(format_args!("online solve {} / {} / {} on {} states", f.name(), v.name(), solver.name(), states.len()));
+            let (fig, gammas) = time_solves(config, &problems, f, v, solver, opts.display);
             per_solver.push((solver, fig.p50, fig.p99, gammas));
             online.push(fig);
         }
@@ -602,11 +612,15 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
             }
         }
         if with_ipm {
+            say(format_args!("ipm cold and warm starts, phases, on {} / {}", f.name(), v.name()));
             ipm_figures(config, &problems, f, v, &mut ipm_warm_cold, &mut ipm_phases_us);
         }
     }
+    if with_ipm {
+        say(format_args!("ipm kernels"));
+    }
     let ipm_kernels_ns = if with_ipm { ipm_kernel_figures() } else { Vec::new() };
-    eprintln!("bench: offline-table step on the same states");
+    say(format_args!("offline-table step on the same states"));
     let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
     let offline_step_us = crate::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
         let mut law = crate::table::TableController::new(config, spec, table, true).ok()?;
@@ -620,7 +634,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
         }
         Some(rec.stats())
     });
-    eprintln!("bench: assurance monitor step on the same states");
+    say(format_args!("assurance monitor step on the same states"));
     let observations = assurance_observations(config, &states);
     let mut assurance = crate::assurance::AssuranceMonitor::new(config);
     let mut rec = LatencyRecorder::new(0);
@@ -634,18 +648,20 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
     }
     let assurance_step_us = rec.stats();
     let prefix = format!("bench{}x{}", std::process::id(), mono_now_ns() % 1_000_000_000);
-    eprintln!("bench: allocations per step");
+    say(format_args!("allocations per step"));
     let allocations = measure_allocations(config, &states, &format!("{prefix}a"))?;
     let mut round_trips = Vec::new();
     let mut recorder_p99_ratio = Vec::new();
     if !opts.skip_round_trip {
         for wait in ["spin", "block"] {
+            say(format_args!("round trip iceoryx2 ({wait}, back to back), {} samples, without and with the recorder", opts.round_trips));
             recorder_pair(&opts.exe, &format!("{prefix}{wait}"), wait, opts.round_trips, false, &mut round_trips, &mut recorder_p99_ratio)?;
             if wait == "block" {
                 // as a 1 kHz loop: the recorder's work then fits between samples
+                say(format_args!("round trip iceoryx2 ({wait}, paced at 1 kHz), {} samples, without and with the recorder", opts.round_trips.min(3000)));
                 recorder_pair(&opts.exe, &format!("{prefix}{wait}k"), wait, opts.round_trips.min(3000), true, &mut round_trips, &mut recorder_p99_ratio)?;
             }
-            eprintln!("bench: round trip unix socket ({wait}), {} samples", opts.round_trips);
+            say(format_args!("round trip unix socket ({wait}), {} samples", opts.round_trips));
             let path = std::env::temp_dir().join(format!("{prefix}{wait}.sock"));
             round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips)?);
         }

@@ -69,8 +69,6 @@ fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(Ch
 /// `--poll-ms 1`), in the same run: the rows and the p99 ratios; `paced`: one round trip per millisecond (a 1 kHz loop) instead of
 /// back to back. Without a recorder binary only the bare row.
 pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usize, paced: bool, rows: &mut Vec<RoundTrip>, ratios: &mut Vec<(&'static str, f64)>) -> Result<(), String> {
-    let how = if paced { "paced at 1 kHz" } else { "back to back" };
-    eprintln!("bench: round trip iceoryx2 ({wait}, {how}), {n} samples, without and with the recorder");
     let bare = iceoryx_round_trip(exe, prefix, wait, n, Attached::None, paced)?.expect("no recorder asked for");
     let _ = IpcConfig::new(prefix).map(|c| c.remove_leftovers());
     rows.push(bare.clone());

@@ -11,7 +11,7 @@ pub mod channel;
 mod figures;
 pub mod sample;
 
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -66,7 +66,7 @@ impl CampaignError {
 /// How progress is shown.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Progress {
-    /// A bar on a terminal, a status line per chunk otherwise.
+    /// A bar on a terminal, a status line every few seconds and at the end otherwise.
     Auto,
     Quiet,
 }
@@ -207,46 +207,6 @@ impl Rows {
     }
 }
 
-/// Shows progress: an indicatif bar on a terminal, a plain line per chunk elsewhere.
-struct Meter {
-    bar: Option<indicatif::ProgressBar>,
-    plain: bool,
-    total: usize,
-    start: Instant,
-}
-
-impl Meter {
-    fn new(progress: Progress, total: usize) -> Meter {
-        let tty = std::io::stderr().is_terminal();
-        let bar = (progress == Progress::Auto && tty).then(|| {
-            let b = indicatif::ProgressBar::new(total as u64);
-            if let Ok(style) = indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, ~{eta} left") {
-                b.set_style(style);
-            }
-            b
-        });
-        Meter { bar, plain: progress == Progress::Auto && !tty, total, start: Instant::now() }
-    }
-
-    fn tick(&self) {
-        if let Some(b) = &self.bar {
-            b.inc(1);
-        }
-    }
-
-    fn chunk_done(&self, done: usize) {
-        if self.plain {
-            eprintln!("controller campaign: {done}/{} runs, {:.1} s", self.total, self.start.elapsed().as_secs_f64());
-        }
-    }
-
-    fn finish(&self) {
-        if let Some(b) = &self.bar {
-            b.finish_and_clear();
-        }
-    }
-}
-
 /// Runs the campaign and writes `campaign.csv`, `solver_times.csv`, `campaign.json`, the
 /// worst runs' trajectories and the figures to `plan.out`.
 pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
@@ -257,7 +217,8 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
         .map_err(|e| CampaignError::bad("--threads", e.to_string()))?;
     let cases = plan.cases();
     let mut rows = Rows::create(&out)?;
-    let meter = Meter::new(plan.progress, cases.len());
+    let display = report::progress::Display::for_stderr(plan.progress == Progress::Quiet);
+    let meter = report::progress::Meter::new("controller campaign", "runs", cases.len() as u64, display);
     let start = Instant::now();
     let mut results: Vec<RunResult> = Vec::with_capacity(cases.len());
     // chunks keep rows in run order on disk while every thread stays busy
@@ -267,16 +228,19 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
             part.par_iter()
                 .map(|case| {
                     let r = run_one(plan, case).map(|(r, _)| r);
-                    meter.tick();
+                    meter.inc();
                     r
                 })
                 .collect::<Result<Vec<_>, _>>()
         })?;
         rows.append(&done)?;
         results.extend(done);
-        meter.chunk_done(results.len());
+        let lost = results.iter().filter(|r| !r.settled).count();
+        let raised = results.iter().filter(|r| r.outside_design_events > 0).count();
+        meter.set(results.len() as u64, || format!("not settled {lost}, outside_design raised {raised}"));
     }
-    meter.finish();
+    let lost = results.iter().filter(|r| !r.settled).count();
+    meter.finish(&format!("not settled {lost}"));
     let wall_s = start.elapsed().as_secs_f64();
     let outcome = aggregate::outcome(&results);
     let of = |f: fn(&RunResult) -> f64| Percentiles::of(&results.iter().map(f).collect::<Vec<_>>());
