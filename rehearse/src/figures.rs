@@ -130,17 +130,20 @@ pub(crate) fn draw(dir: &Path, plant_dir: &Path, ctl_dir: &Path, realtime: bool,
     errors
 }
 
-/// The one-screen report's p99.9 cell of a timing entry: `formatted`, marked `*` when the
-/// entry's n does not support p99.9 (fewer than 1000 samples: it is then the max).
-pub(crate) fn p999_cell(entry: &Value, formatted: String) -> String {
+/// The one-screen report's cell of percentile `p` (0.99, 0.999) of a timing entry:
+/// `formatted`, marked `*` when the entry's n does not support it (p > 1 - 1/n: fewer than 100
+/// samples for p99, 1000 for p99.9; it is then the max).
+pub(crate) fn percentile_cell(entry: &Value, p: f64, formatted: String) -> String {
     match entry.get("n").and_then(Value::as_u64) {
-        Some(n) if n > 0 && !percentile_supported(0.999, n) => formatted + "*",
+        Some(n) if n > 0 && !percentile_supported(p, n) => formatted + "*",
         _ => formatted,
     }
 }
 
-/// The footnote of [`p999_cell`]'s mark, when a row of `timing` carries it.
-pub(crate) fn p999_note(timing: &serde_json::Map<String, Value>) -> Option<String> {
-    let marked = TIMING.iter().filter_map(|(name, _)| timing.get(*name)).any(|v| p999_cell(v, String::new()) == "*");
-    marked.then(|| "               * p99.9 not supported by n < 1000 (p > 1 - 1/n): it is the largest sample".to_string())
+/// The footnote of [`percentile_cell`]'s marks, when a row of `timing` carries one.
+pub(crate) fn percentile_note(timing: &serde_json::Map<String, Value>) -> Option<String> {
+    let rows: Vec<&Value> = TIMING.iter().filter_map(|(name, _)| timing.get(*name)).collect();
+    let marked = |p: f64| rows.iter().any(|v| percentile_cell(v, p, String::new()) == "*");
+    let which: Vec<&str> = [(0.99, "p99 by n < 100"), (0.999, "p99.9 by n < 1000")].into_iter().filter(|(p, _)| marked(*p)).map(|(_, w)| w).collect();
+    (!which.is_empty()).then(|| format!("               * not supported ({}; p > 1 - 1/n): the largest sample", which.join(", ")))
 }

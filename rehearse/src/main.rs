@@ -793,8 +793,8 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
             f("mean"),
             f("p50"),
             f("p90"),
-            f("p99"),
-            figures::p999_cell(v, f("p999")),
+            figures::percentile_cell(v, 0.99, f("p99")),
+            figures::percentile_cell(v, 0.999, f("p999")),
             f("max")
         );
     };
@@ -810,7 +810,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
             }
         }
     }
-    if let Some(note) = figures::p999_note(&timing) {
+    if let Some(note) = figures::percentile_note(&timing) {
         say!("{note}");
     }
     say!("  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm, *.png; plant/ and controller/ hold each process's own", out.display());

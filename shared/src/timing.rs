@@ -27,6 +27,9 @@ pub struct LatencyStats {
     /// [`percentile_supported`]): then `p999` is the largest sample, nothing more.
     #[serde(default)]
     pub p999_supported: bool,
+    /// The same for p99 (n < 100: `p99` is the largest sample).
+    #[serde(default)]
+    pub p99_supported: bool,
 }
 
 /// True when `n` samples support the percentile `p` (a fraction): p <= 1 - 1/n, i.e. at least
@@ -118,6 +121,7 @@ impl LatencyRecorder {
             p999: q(0.999),
             max: us(self.hist.max()),
             p999_supported: percentile_supported(0.999, self.hist.len()),
+            p99_supported: percentile_supported(0.99, self.hist.len()),
         }
     }
 
@@ -225,9 +229,11 @@ mod tests {
         assert!(!percentile_supported(0.5, 1));
         assert!(!percentile_supported(0.5, 0));
         let mut r = LatencyRecorder::new(0);
-        (1..=200u64).for_each(|i| r.record_ns(i * 1000));
+        (1..=50u64).for_each(|i| r.record_ns(i * 1000));
+        assert!(!r.stats().p99_supported, "50 samples: p99 is the max");
+        (51..=200u64).for_each(|i| r.record_ns(i * 1000));
         let s = r.stats();
-        assert!(!s.p999_supported);
+        assert!(!s.p999_supported && s.p99_supported);
         assert!((s.p999 - s.max).abs() < 0.5, "at n = 200, p99.9 is the max: {s:?}");
         (1..=800u64).for_each(|i| r.record_ns(i * 1000));
         assert!(r.stats().p999_supported);

@@ -160,6 +160,7 @@ fn lockstep_trajectory_equals_the_offline_simulation() {
         check_hgrm(&dir.join(&format!("{name}.hgrm")), &t[name]);
         // 50 samples do not support p99.9, and the timing entry says so
         assert_eq!(t[name]["p999_supported"], false, "{name}");
+        assert_eq!(t[name]["p99_supported"], false, "{name}: 50 samples do not support p99 either");
     }
     // the final sample's acknowledgement is no round trip: its row has none, the others all do
     let plant = Csv::read(&dir.join("plant/plant.csv"));
@@ -172,9 +173,11 @@ fn lockstep_trajectory_equals_the_offline_simulation() {
         assert!(r[rt].parse::<f64>().unwrap() >= min, "{r:?}");
     }
     assert!(t.get("wakeup_jitter_us").is_none() && t.get("period_us").is_none());
-    // the one-screen report marks the unsupported p99.9 and says why
+    // the one-screen report marks the unsupported p99 and p99.9 (n = 50) and says why
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("* p99.9 not supported by n < 1000"), "{stdout}");
+    let rt_row = stdout.lines().find(|l| l.trim_start().starts_with("round_trip_us")).expect("a round_trip_us row");
+    assert_eq!(rt_row.matches('*').count(), 2, "p99 and p99.9 marked: {rt_row}");
+    assert!(stdout.contains("* not supported (p99 by n < 100, p99.9 by n < 1000"), "{stdout}");
     // the round trip contains the controller's step, which contains the solve
     assert!(t["round_trip_us"]["min"].as_f64() >= t["step_us"]["min"].as_f64());
     // the report went to stdout
