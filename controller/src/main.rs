@@ -420,7 +420,7 @@ fn replay(args: ReplayArgs) -> ExitCode {
     };
     print!("{}", controller::replay::report_text(&report));
     if let Some(out) = &args.out {
-        let text = serde_json::to_string_pretty(&report).expect("the report serialises") + "\n";
+        let text = shared::records::json_text(&report).expect("the report serialises");
         if let Err(e) = runtime::files::write_atomic(out, &text) {
             eprintln!("controller replay: --out {}: {e}", out.display());
             return ExitCode::from(1);
