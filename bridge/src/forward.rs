@@ -568,7 +568,7 @@ impl<R: LocalRole> Bridge<R> {
         None
     }
 
-    /// Offers the summary so far (`end: "running"`) to the writer thread. A failed write is
+    /// Offers the summary so far (`outcome: "running"`) to the writer thread. A failed write is
     /// reported once, ends the checkpoints, and the bridge goes on forwarding: the loop matters
     /// more than its record (the final summary is still attempted at exit).
     pub(crate) fn checkpoint(&mut self, now: u64, started: u64) {

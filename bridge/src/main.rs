@@ -24,7 +24,7 @@
 //! endpoint, and the loop resumes.
 //!
 //! Exit codes: [`bridge::exit`]. `DIR/bridge_summary.json` is written at exit,
-//! and rewritten every [`forward::CHECKPOINT_EVERY`] while running (`end: "running"`) by a writer thread,
+//! and rewritten every [`forward::CHECKPOINT_EVERY`] while running (`outcome: "running"`) by a writer thread,
 //! so a killed bridge leaves its counts up to the last second.
 //!
 //! The binary's own modules: the command line (`cli`), its validation into [`settings::Settings`]

@@ -117,8 +117,11 @@ pub struct BridgeSummary {
     pub lease_ms: u64,
     pub contract_id: String,
     /// `stopped` (SIGINT/SIGTERM), `max_runtime`, `refused_peer`, `failed`; `running` in a
-    /// checkpoint written during the run (what a killed bridge leaves behind).
+    /// checkpoint written during the run (what a killed bridge leaves behind). The key is
+    /// `outcome`: `end` is a jq keyword.
+    #[serde(rename = "outcome")]
     pub end: String,
+    #[serde(rename = "outcome_detail")]
     pub end_detail: Option<String>,
     /// The process's exit code; -1 in a checkpoint.
     pub exit_code: i32,

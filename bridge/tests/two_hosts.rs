@@ -429,7 +429,7 @@ fn running_realtime_loop(l: &Layout) -> (Proc, Proc, Proc, Proc) {
 /// unanswered one) and tracks again. Returns (held, final error).
 fn assert_outage_then_resumed(l: &Layout, min_held: u64) -> (u64, f64) {
     let ps = l.json("plant/summary.json");
-    assert_eq!(ps["end"], "completed", "{ps}");
+    assert_eq!(ps["outcome"], "completed", "{ps}");
     let held = u(&ps, "/hold_steps");
     let skipped = u(&ps, "/skipped_periods");
     assert!(held + skipped >= min_held, "held {held} + skipped {skipped} periods, expected at least {min_held}");
@@ -470,7 +470,7 @@ fn lockstep_over_the_bridge_equals_the_direct_loop() {
     lockstep_loop(&l, "20");
 
     let ps = l.json("plant/summary.json");
-    assert_eq!(ps["end"], "completed", "{ps}");
+    assert_eq!(ps["outcome"], "completed", "{ps}");
     assert_eq!(u(&ps, "/answered"), 200);
     let err = f(&ps, "/final_position_error_m");
     assert!(err < 0.02, "final position error {err} m");
@@ -600,7 +600,7 @@ fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
     assert!(u(&a2, "/frames/published") >= 100, "{a2}");
     // the killed bridge left its last checkpoint (at most 1 s old; it had forwarded for > 3 s)
     let a = l.json("bridge-a/bridge_summary.json");
-    assert_eq!((a["end"].as_str(), a["exit_code"].as_i64()), (Some("running"), Some(-1)), "{a}");
+    assert_eq!((a["outcome"].as_str(), a["exit_code"].as_i64()), (Some("running"), Some(-1)), "{a}");
     assert!(u(&a, "/frames/sent") >= 20 && u(&a, "/frames/published") >= 20, "{a}");
     assert!(f(&a, "/runtime_s") >= 2.0, "{a}");
 }
@@ -619,7 +619,7 @@ fn a_mismatched_peer_is_refused() {
     let log = bb.log_text();
     assert!(log.contains("refusing the peer") && log.contains("c99-") && log.contains("contract version 1"), "{log}");
     let b = l.json("bridge-b/bridge_summary.json");
-    assert_eq!(b["end"], "refused_peer");
+    assert_eq!(b["outcome"], "refused_peer");
     assert_eq!(u(&b, "/link/endpoint_creates"), 0);
 }
 
@@ -647,7 +647,7 @@ fn an_unreachable_far_end_looks_like_no_controller() {
     assert!(plant.log_text().contains("did not appear"), "{}", plant.log_text());
     assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
     let a = l.json("bridge-a/bridge_summary.json");
-    assert_eq!(a["end"], "stopped", "{a}");
+    assert_eq!(a["outcome"], "stopped", "{a}");
     assert_eq!(u(&a, "/link/remote_bridge_ups"), 0);
     assert_eq!(u(&a, "/link/local_peer_ups"), 1, "{a}");
     assert_eq!(u(&a, "/frames/sent"), 0);

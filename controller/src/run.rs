@@ -208,6 +208,8 @@ pub struct ControllerFaults {
 
 #[derive(Serialize)]
 pub struct RunSummary {
+    /// The key is `outcome`: `end` is a jq keyword.
+    #[serde(rename = "outcome")]
     pub end: Option<RunEnd>,
     pub mode: &'static str,
     pub law: String,
@@ -632,7 +634,7 @@ impl<'a> Session<'a> {
         }
     }
 
-    /// A checkpoint (`end` None) goes to the writer thread; the final summary is written here,
+    /// A checkpoint (`outcome` None) goes to the writer thread; the final summary is written here,
     /// after the writer has finished (so no late checkpoint replaces it).
     fn write(&mut self, end: Option<RunEnd>) -> Result<(), RunError> {
         let summary = self.summary(end);

@@ -8,7 +8,7 @@
 //! `--controller-timeout-s` mid-run; 9 an injected `--fault exit`;
 //! 128 + signal when stopped by SIGINT/SIGTERM (outputs are written in every case once the
 //! output directory exists; `summary.json` is also rewritten every 50 periods, so a killed
-//! plant leaves a recent one with `end: "running"`).
+//! plant leaves a recent one with `outcome: "running"`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

@@ -46,9 +46,12 @@ pub struct PlantSummary {
     pub steps: u64,
     /// `completed`, `interrupted`, `controller_lost` (no live controller for longer than the
     /// controller timeout), `controller_absent` (never appeared), `failed` (I/O or IPC
-    /// error), or `running` (a checkpoint written during the run).
+    /// error), or `running` (a checkpoint written during the run). The key is `outcome`: `end`
+    /// is a jq keyword.
+    #[serde(rename = "outcome")]
     pub end: String,
     /// Details of a failed or lost run.
+    #[serde(rename = "outcome_detail")]
     pub end_detail: Option<String>,
     pub exit_code: i32,
     #[serde(flatten)]
@@ -129,7 +132,7 @@ impl PlantSummary {
 }
 
 impl PlantSummary {
-    /// A summary written during the run (`end: "running"`), from a loop checkpoint: the
+    /// A summary written during the run (`outcome: "running"`), from a loop checkpoint: the
     /// counters so far; latency statistics are left empty (they are written at the end).
     pub fn checkpoint(labels: Labels, steps: u64, config: &Config, c: &Checkpoint<'_>) -> PlantSummary {
         let t = c.next_seq as f64 * labels.period_s;

@@ -109,7 +109,7 @@ def main(argv=None):
             answered += 1
             if a.progress:
                 print(f"step {s.seq}", flush=True)
-    print(json.dumps({"end": end, "answered": answered, "controller_run_id": f"{run_id:#018x}"}))
+    print(json.dumps({"outcome": end, "answered": answered, "controller_run_id": f"{run_id:#018x}"}))
     return 0 if end == "completed" else 4
 
 

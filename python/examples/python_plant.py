@@ -158,7 +158,7 @@ def main(argv=None):
             if a.progress:
                 print(f"step {k}", flush=True)
             k += 1
-    summary = {"end": end, "mode": a.mode, "steps": steps, "plant_run_id": f"{run_id:#018x}", **counts,
+    summary = {"outcome": end, "mode": a.mode, "steps": steps, "plant_run_id": f"{run_id:#018x}", **counts,
                "max_input_norm": max_u, "settle_time_s": settle,
                "final_position_error_m": model.position_error(z, steps * model.PERIOD_S),
                "round_trip_us": percentiles(rtts)}

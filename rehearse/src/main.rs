@@ -615,7 +615,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     if let Some(r) = &recording {
         summary.insert("recording".into(), r.clone());
     }
-    summary.insert("ends".into(), json!({"plant": get(&plant_sum, "end"), "controller": get(&ctl_sum, "end")}));
+    summary.insert("outcomes".into(), json!({"plant": get(&plant_sum, "outcome"), "controller": get(&ctl_sum, "outcome")}));
     summary.insert("rt".into(), json!({"plant": get(&plant_sum, "rt"), "controller": get(&ctl_sum, "rt")}));
     summary.insert(
         "process_dirs".into(),
@@ -680,9 +680,9 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     say!(
         "  processes    plant: exit {} ({})   controller: exit {} ({})   wall {:.1} s",
         codes(&plants),
-        get(&plant_sum, "end").as_str().unwrap_or("no summary"),
+        get(&plant_sum, "outcome").as_str().unwrap_or("no summary"),
         codes(&ctls),
-        get(&ctl_sum, "end").as_str().unwrap_or("no summary"),
+        get(&ctl_sum, "outcome").as_str().unwrap_or("no summary"),
         wall_s
     );
     say!(

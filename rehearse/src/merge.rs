@@ -161,7 +161,7 @@ pub fn tracking_from_csv(text: &str, base: &Map<String, Value>) -> Map<String, V
 pub fn patch_killed_controller(summary: &mut Value, csv: &Path) {
     let rows = fs::read_to_string(csv).ok().and_then(|t| complete_rows(&t).map(|(_, r)| r.len())).unwrap_or(0);
     if !summary.is_object() {
-        *summary = json!({"end": "killed"});
+        *summary = json!({"outcome": "killed"});
     }
     summary["answered"] = json!(rows);
     summary["counters_from_csv"] = json!(true);
@@ -203,7 +203,7 @@ pub fn patch_killed_plant(summary: &mut Value, csv: &Path) {
         }
     }
     if !summary.is_object() {
-        *summary = json!({"end": "killed", "faults": {}});
+        *summary = json!({"outcome": "killed", "faults": {}});
     }
     for (k, v) in [("periods_integrated", periods), ("answered", answered), ("hold_steps", held), ("late_torques", late), ("skipped_periods", skipped), ("rejected_torques", rejected), ("open_loop_answers", open_loop)] {
         summary[k] = json!(v);

@@ -226,7 +226,7 @@ pub fn merge(hosts: &Hosts, lease_ms: u64, plant_side: &[BridgeRun<'_>], control
                 "wrong_identity": total_at("/security/refused/wrong_identity"),
                 "second_peer": total_at("/security/refused/second_peer"),
             },
-            "ends": sums.iter().map(|s| get(s, "end")).collect::<Vec<_>>(),
+            "outcomes": sums.iter().map(|s| get(s, "outcome")).collect::<Vec<_>>(),
         })
     };
     let summary = json!({

@@ -19,7 +19,7 @@ pub const PLANT_CSV_HEADER: &str =
 /// Version of the layout of the JSON records (`summary.json` of every process and of
 /// `rehearse`, `timing.json`, `bench.json`, `bridge_summary.json`): raised when a key changes
 /// meaning or goes; new keys do not raise it.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// A record with `schema_version` as its first key (the record's own keys follow).
 #[derive(Serialize)]
@@ -89,12 +89,12 @@ mod tests {
     fn a_versioned_record_leads_with_its_schema_version() {
         #[derive(Serialize)]
         struct R {
-            end: &'static str,
+            outcome: &'static str,
             n: u32,
         }
-        let text = serde_json::to_string(&Versioned::new(&R { end: "completed", n: 3 })).unwrap();
-        assert_eq!(text, r#"{"schema_version":1,"end":"completed","n":3}"#);
-        assert_eq!(json_text(&R { end: "x", n: 1 }).unwrap(), "{\n  \"schema_version\": 1,\n  \"end\": \"x\",\n  \"n\": 1\n}\n");
+        let text = serde_json::to_string(&Versioned::new(&R { outcome: "completed", n: 3 })).unwrap();
+        assert_eq!(text, r#"{"schema_version":2,"outcome":"completed","n":3}"#);
+        assert_eq!(json_text(&R { outcome: "x", n: 1 }).unwrap(), "{\n  \"schema_version\": 2,\n  \"outcome\": \"x\",\n  \"n\": 1\n}\n");
     }
 
     #[test]

@@ -25,7 +25,7 @@ def test_python_controller_drives_the_rust_plant(binaries, procs, table, tmp_pat
     assert ctl.finish(60) == 0, ctl.describe()
     assert plant.finish(60) == 0, plant.describe()
     s = read_json(tmp_path / "plant" / "summary.json")
-    assert s["end"] == "completed" and s["answered"] == 200 and s["final_answered"]
+    assert s["outcome"] == "completed" and s["answered"] == 200 and s["final_answered"]
     assert s["rejected_torques"] == 0 and s["faults"]["watchdog_trips"] == 0
     assert len(s["faults"]["controller_runs"]) == 1
     # the fixed gain brings the robot onto the circle (from 2.5 m off at the start)
@@ -41,7 +41,7 @@ def test_the_plant_watchdog_catches_a_stalled_python_controller(binaries, procs,
     assert plant.finish(60) == 0, plant.describe()
     s = read_json(tmp_path / "plant" / "summary.json")
     f = s["faults"]
-    assert s["end"] == "completed"
+    assert s["outcome"] == "completed"
     assert f["watchdog_trips"] == 1 and f["safe_state_exits"] == 1 and not f["in_safe_state_at_end"]
     entry = next(e for e in f["events"] if e["kind"] == "safe_state_entry")
     assert entry["cause"] == "lockstep_timeout" and entry["seq"] == 10
@@ -65,7 +65,7 @@ def test_the_plant_watchdog_catches_a_killed_python_controller(binaries, procs, 
     assert plant.finish(60) == 4, plant.describe()  # 4: the controller was lost
     s = read_json(tmp_path / "plant" / "summary.json")
     f = s["faults"]
-    assert s["end"] == "controller_lost"
+    assert s["outcome"] == "controller_lost"
     assert f["watchdog_trips"] == 1 and f["in_safe_state_at_end"]
     assert f["controller_lost"] == 1
     entry = next(e for e in f["events"] if e["kind"] == "safe_state_entry")

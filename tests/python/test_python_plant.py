@@ -21,7 +21,7 @@ def offline_gamma0(binaries, tmp_path):
 
 
 def check_controller_tracked(summary):
-    assert summary["end"] == "completed"
+    assert summary["outcome"] == "completed"
     assert summary["mode"] == "lockstep"
     assert summary["answered"] == 200
     tr = summary["tracking"]
@@ -73,12 +73,12 @@ def test_python_plant_in_realtime_accounts_for_every_period(binaries, procs, tmp
     assert plant.finish(120) == 0, plant.describe()
     assert ctl.finish(60) == 0, ctl.describe()
     p = read_json(tmp_path / "plant.json")
-    assert p["mode"] == "realtime" and p["end"] == "completed"
+    assert p["mode"] == "realtime" and p["outcome"] == "completed"
     assert p["answered"] + p["held"] + p["skipped"] == 200
     assert p["answered"] >= 100, p
     assert p["max_input_norm"] <= U_MAX * (1 + 1e-9)
     s = read_json(tmp_path / "ctl" / "summary.json")
-    assert s["mode"] == "realtime" and s["end"] == "completed"
+    assert s["mode"] == "realtime" and s["outcome"] == "completed"
     assert s["solve_budget_ms"] is not None
     assert s["torques_above_umax"] == 0
     # the controller answered every sample it got, the plant applied the in-time ones

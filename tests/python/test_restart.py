@@ -21,7 +21,7 @@ def test_controller_resumes_with_a_restarted_python_plant(binaries, procs, tmp_p
     assert second.finish(60) == 0, second.describe()
     assert ctl.finish(30) == 0, ctl.describe()
     s = read_json(tmp_path / "ctl" / "summary.json")
-    assert s["end"] == "completed"
+    assert s["outcome"] == "completed"
     assert s["faults"]["plant_lost"] == 1
     assert s["faults"]["reconnects"] == 1
     assert s["plant_runs_seen"] == 2

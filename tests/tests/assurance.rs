@@ -153,7 +153,7 @@ fn on_outside_design_exit_ends_the_controller_with_code_5_and_safe_state_command
     let (_, cdir, code) = two_process(&dir, &["--mass-scale", "2", "--controller-timeout-s", "1"], &["--on-outside-design", "exit"]);
     assert_eq!(code, 5, "exit code of --on-outside-design exit");
     let s = read_json(&cdir.join("summary.json"));
-    assert_eq!(s["end"], "outside_design");
+    assert_eq!(s["outcome"], "outside_design");
     let step = detected("exit", &s["tracking"]["assurance"], "beta");
     assert_eq!(s["answered"].as_u64().unwrap(), step + 1, "it answered the detecting sample, then stopped");
 

@@ -392,7 +392,7 @@ fn unit_command_lines_run_the_loop_and_notify_readiness_and_the_watchdog_from_th
 
     // the run landed in its own folder, and petting cost the loop no allocation
     let s = read_json(&plant_runs[0].join("summary.json"));
-    assert_eq!(s["end"], "completed", "{s}");
+    assert_eq!(s["outcome"], "completed", "{s}");
     assert_eq!(u64_at(&s, "/hot_path/allocations"), u64_at(&s, "/hot_path/publishes"), "plant hot path: {}", s["hot_path"]);
     assert!(u64_at(&s, "/faults/injected") == 1, "the stall was injected: {}", s["faults"]);
     let ctrl_runs = run_folders(&state_dir.join("labmate/runs/controller"));
@@ -605,7 +605,7 @@ fn out_root_gives_each_run_its_folder_and_keeps_the_newest() {
     let kept = run_folders(&root);
     assert!(!kept.contains(&made[0]) && kept.contains(&made[1]) && kept.contains(&made[2]), "the oldest goes: {made:?} -> {kept:?}");
     for k in &kept {
-        assert_eq!(read_json(&k.join("summary.json"))["end"], "controller_absent", "{}", k.display());
+        assert_eq!(read_json(&k.join("summary.json"))["outcome"], "controller_absent", "{}", k.display());
     }
     for (args, word) in [(&["plant", "--out-root", "x", "--keep-runs", "0"][..], "--keep-runs"), (&["controller", "run", "--out-root", "x", "--keep-runs", "10001"][..], "--keep-runs"), (&["plant", "--out", "a", "--out-root", "b"][..], "--out-root")] {
         let mut c = command(args[0]);

@@ -88,7 +88,7 @@ fn controller_crash_kill_9_the_plant_goes_safe_and_a_restarted_controller_resume
     common_checks(&dir, &out, &s, &prefix);
     // the killed controller's SIGKILL is expected; the restarted one and the plant completed
     assert_eq!(s["exit_codes_all"], serde_json::json!({"plant": [0], "controller": [137, 0]}), "{}", s["exit_codes_all"]);
-    assert_eq!(s["ends"], serde_json::json!({"plant": "completed", "controller": "completed"}));
+    assert_eq!(s["outcomes"], serde_json::json!({"plant": "completed", "controller": "completed"}));
     let f = &s["faults"];
     assert_eq!(f["injected_into"], "launcher");
     // the plant found the controller gone (dead-node scan), went safe, and a new controller
@@ -135,7 +135,7 @@ fn controller_crash_kill_9_the_plant_goes_safe_and_a_restarted_controller_resume
     assert_eq!(merged.rows.len(), c1.rows.len() + c2.rows.len());
     assert_eq!(s["steps"].as_u64().unwrap() as usize, merged.rows.len());
     assert_eq!(s["tracking_merged_from_csv"], true);
-    assert_eq!(read_json(&dir.join("controller.2/summary.json"))["end"], "completed");
+    assert_eq!(read_json(&dir.join("controller.2/summary.json"))["outcome"], "completed");
     // it tracks again after the restart
     assert!(s["final_position_error_m"].as_f64().unwrap() < 0.05, "{}", s["final_position_error_m"]);
 }
@@ -146,7 +146,7 @@ fn plant_crash_kill_9_the_controller_sees_it_lost_and_a_restarted_plant_resumes_
     let (out, s, prefix) = rehearse(&dir, &[&REALTIME[..], &["--fault", "plant-crash", "--fault-step", "60", "--fault-ms", "300"]].concat());
     common_checks(&dir, &out, &s, &prefix);
     assert_eq!(s["exit_codes_all"], serde_json::json!({"plant": [137, 0], "controller": [0]}), "{}", s["exit_codes_all"]);
-    assert_eq!(s["ends"], serde_json::json!({"plant": "completed", "controller": "completed"}));
+    assert_eq!(s["outcomes"], serde_json::json!({"plant": "completed", "controller": "completed"}));
     let f = &s["faults"];
     // the controller declared the plant lost once, and resynchronised on the new plant run
     assert_eq!(u64_at(f, "/plant_lost"), 1, "{f}");
@@ -166,7 +166,7 @@ fn plant_crash_kill_9_the_controller_sees_it_lost_and_a_restarted_plant_resumes_
     // thread): a whole summary, at most one checkpoint interval behind its CSV
     let p1 = plant_rows(&dir.join("plant/plant.csv"));
     let ck = read_json(&dir.join("plant/summary.json"));
-    assert_eq!(ck["end"], "running", "{ck}");
+    assert_eq!(ck["outcome"], "running", "{ck}");
     let at_checkpoint = u64_at(&ck, "/periods_integrated");
     let logged = p1.rows.len() as u64;
     assert!(at_checkpoint % 50 == 0 && at_checkpoint <= logged && logged < at_checkpoint + 50 + 2, "checkpoint at {at_checkpoint} periods, {logged} logged");

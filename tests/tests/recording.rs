@@ -176,7 +176,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     let (o, r) = replay(&file, &["--config", config, "--solver", "ipm"], &dir.join("same.json"));
     expect_success("replay (same solver)", &o);
     assert_eq!((r["compared"].as_u64(), r["differing"].as_u64(), r["max_abs_du"].as_f64()), (Some(200), Some(0), Some(0.0)), "{r}");
-    assert_eq!(r["schema_version"], 1, "{r}");
+    assert_eq!(r["schema_version"], 2, "{r}");
     assert_eq!(r["first_difference"], Value::Null);
 
     // another law: a 1 us solve budget no solve meets (the fallback gain answers), so it

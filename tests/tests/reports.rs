@@ -19,6 +19,16 @@ fn rehearse_for(duration: &str, out_args: &[&str], extra: &[&str]) -> std::proce
     c
 }
 
+/// Keys (at any depth) that are jq keywords, so that `jq '{key}'` would not parse.
+fn jq_keyword_keys(v: &serde_json::Value) -> Vec<String> {
+    const JQ_KEYWORDS: [&str; 18] = ["def", "as", "if", "then", "elif", "else", "end", "reduce", "foreach", "try", "catch", "label", "import", "include", "and", "or", "not", "__loc__"];
+    match v {
+        serde_json::Value::Object(m) => m.iter().flat_map(|(k, v)| JQ_KEYWORDS.contains(&k.as_str()).then(|| k.clone()).into_iter().chain(jq_keyword_keys(v))).collect(),
+        serde_json::Value::Array(a) => a.iter().flat_map(jq_keyword_keys).collect(),
+        _ => Vec::new(),
+    }
+}
+
 fn read(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
@@ -41,10 +51,16 @@ fn a_run_writes_an_attachable_report_and_failed_criteria_exit_5_after_writing_ev
     let tracking = stdout.lines().find(|l| l.contains("  tracking ")).expect("a tracking line on stdout");
     assert!(md.contains(tracking), "{md}");
     let s = read_json(&pass.join("summary.json"));
-    assert_eq!(s["schema_version"], 1);
+    assert_eq!(s["schema_version"], 2);
     for json in ["timing.json", "plant/summary.json", "controller/summary.json"] {
-        assert_eq!(read_json(&pass.join(json))["schema_version"], 1, "{json}");
+        assert_eq!(read_json(&pass.join(json))["schema_version"], 2, "{json}");
     }
+    // no key anywhere in a record is a jq keyword (`jq '{end}'` is a syntax error)
+    for json in ["summary.json", "timing.json", "plant/summary.json", "controller/summary.json"] {
+        let bad = jq_keyword_keys(&read_json(&pass.join(json)));
+        assert!(bad.is_empty(), "{json} has jq keywords as keys: {bad:?}");
+    }
+    assert_eq!((s["outcomes"]["plant"].as_str(), s["outcomes"]["controller"].as_str()), (Some("completed"), Some("completed")), "{s}");
     assert_eq!(s["criteria"][1], serde_json::json!({"criterion": "steps==5", "value": 5.0, "pass": true}));
     let prov = &s["provenance"];
     assert!(prov["command_line"].as_str().unwrap().contains("--criteria"), "{prov}");

@@ -341,7 +341,7 @@ fn a_full_disk_leaves_whole_rows_names_the_failed_write_and_exits_1() {
     for (role, summary) in [("plant", "plant/summary.json"), ("controller", "controller/summary.json")] {
         if let Ok(t) = std::fs::read_to_string(mnt.join(summary)) {
             if let Ok(v) = serde_json::from_str::<Value>(&t) {
-                assert_ne!(v["end"], "completed", "{role} reported completed on a full disk: {v}");
+                assert_ne!(v["outcome"], "completed", "{role} reported completed on a full disk: {v}");
             }
         }
     }
@@ -459,7 +459,7 @@ fn implausible_values_are_refused_under_their_key_and_a_diverging_plant_exits_1(
     let out = run("plant", plant_cmd(&prefix, &dir.join("dp"), &["--resume-from", rec.to_str().unwrap(), "--controller-timeout-s", "120"]));
     drop(ctl);
     expect_exit("diverging plant", &out, 1, &["not finite"]);
-    assert_eq!(read_json(&dir.join("dp/summary.json"))["end"], "failed");
+    assert_eq!(read_json(&dir.join("dp/summary.json"))["outcome"], "failed");
 }
 
 /// An interrupted run is told apart from a completed one on both sides: the plant exits with
@@ -479,7 +479,7 @@ fn an_interrupted_plant_is_not_a_completed_run_for_the_controller() {
         assert_eq!(po.status.code(), Some(code), "plant: {}", stderr(&po));
         assert_eq!(co.status.code(), Some(4), "controller: {}", stderr(&co));
         let s = read_json(&cout.join("summary.json"));
-        assert_eq!(s["end"], "plant_aborted", "{s}");
+        assert_eq!(s["outcome"], "plant_aborted", "{s}");
         let p = Csv::read(&pout.join("plant.csv"));
         let flags: u32 = p.rows.last().unwrap()[p.col("flags")].parse().unwrap();
         assert_ne!(flags & state_flags::ABORTED, 0, "the final sample says ABORTED");

@@ -363,7 +363,7 @@ fn ctrl_c_stops_both_processes_with_their_outputs_written() {
     assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
     let s = read_json(&dir.join("summary.json"));
     assert_eq!(s["exit_codes"], serde_json::json!({"plant": 130, "controller": 130}));
-    assert_eq!(s["ends"], serde_json::json!({"plant": "interrupted", "controller": "interrupted"}));
+    assert_eq!(s["outcomes"], serde_json::json!({"plant": "interrupted", "controller": "interrupted"}));
     // what was written is complete and consistent
     let traj = Csv::read(&dir.join("trajectory.csv"));
     let answered = s["answered"].as_u64().unwrap() as usize;
@@ -416,7 +416,7 @@ fn a_plant_without_controller_gives_up_with_exit_3() {
     assert_eq!(out.status.code(), Some(3), "{err}");
     assert!(err.contains("controller did not appear within 0.3 s"), "{err}");
     let s = read_json(&dir.join("summary.json"));
-    assert_eq!(s["end"], "controller_absent");
+    assert_eq!(s["outcome"], "controller_absent");
     assert_eq!(s["exit_code"], 3);
     assert_eq!(s["published"], 0);
     let _ = IpcConfig::new(&prefix).unwrap().remove_leftovers();
