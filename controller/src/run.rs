@@ -316,7 +316,9 @@ impl<'a> Session<'a> {
             opts,
             out,
             csv,
-            line: Vec::with_capacity(1024),
+            // 36 numbers of up to ~27 characters (shortest form of a small value) and the rest:
+            // room enough that the row never reallocates
+            line: Vec::with_capacity(4096),
             checkpoints,
             run_id: new_run_id(),
             solve_rec: LatencyRecorder::new(capacity),

@@ -14,7 +14,8 @@ use crate::counts::{Counters, PlantFaults};
 ///
 /// * `seq`, `t`: sample index and plant time `seq * T` (s).
 /// * `x, y, phi, v, omega`: the state measured at the start of the period (what was published;
-///   for `skipped` rows, what would have been), shortest round-trip decimal.
+///   for `skipped` rows, what would have been), in the one float format of every CSV
+///   (see `shared::records`).
 /// * `u1, u2`: the input applied over the period (N m); on the `final` row, the controller's
 ///   answer to the final sample (logged, not applied).
 /// * `held`: 1 when no valid torque was there by the deadline, so the plant supplied `u`: its
@@ -186,7 +187,8 @@ impl<W: RowWrite> CsvLog<W> {
         if header {
             w.write_row(format!("{PLANT_CSV_HEADER}\n").as_bytes())?;
         }
-        Ok(CsvLog { w, line: Vec::with_capacity(512) })
+        // 7 numbers of up to ~27 characters (shortest form of a small value) and the rest
+        Ok(CsvLog { w, line: Vec::with_capacity(1024) })
     }
 
     pub fn into_inner(self) -> W {
@@ -204,7 +206,7 @@ fn us(w: &mut impl Write, ns: Option<u64>) -> io::Result<()> {
 fn format_row(w: &mut impl Write, r: &StepRow) -> io::Result<()> {
     write!(w, "{},{:.6},", r.seq, r.t)?;
     for v in r.z.iter().chain(r.u.iter()) {
-        write!(w, "{v:e},")?;
+        write!(w, "{v},")?;
     }
     write!(w, "{},{},", u8::from(r.held), r.torque.name())?;
     us(w, r.round_trip_ns)?;

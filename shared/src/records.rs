@@ -1,6 +1,11 @@
 //! The formats of the record files the processes write, which the launcher, the tests and a
 //! rig's tools read: the CSV headers, the settle threshold, and the percentiles every summary
 //! computes the same way.
+//!
+//! **Numbers in every CSV** (`trajectory.csv`, `plant.csv`, `campaign.csv`): a value is Rust's
+//! shortest decimal that reads back to the same bits (`{}`: exact, no exponent; `NaN`, `inf`);
+//! a time is a decimal on its grid: `t` in s with 6 decimals, latencies (`*_us`) in us with 3
+//! (1 ns), stamps (`*_ns`) in integer ns.
 
 use serde::Serialize;
 

@@ -139,8 +139,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     }
     assert_eq!(meta["contract_version"], "1");
 
-    // values: plant.csv writes z and the applied u in shortest round-trip form (bit-exact);
-    // trajectory.csv writes u with 9 decimals
+    // values: plant.csv and trajectory.csv write z and u in shortest round-trip form (bit-exact)
     let plant = Csv::read(&dir.join("run/plant/plant.csv"));
     let traj = Csv::read(&dir.join("run/controller/trajectory.csv"));
     assert_eq!(plant.rows.len(), 201);
@@ -163,7 +162,8 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
         if k < 200 {
             assert_eq!(u.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), applied.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "torque {k} vs plant.csv");
             for (i, n) in ["u1", "u2"].iter().enumerate() {
-                assert_eq!(format!("{:.9}", u[i]), traj.rows[k][col(&traj, n)], "torque {k} {n} vs trajectory.csv");
+                let cell: f64 = traj.rows[k][col(&traj, n)].parse().unwrap();
+                assert_eq!(cell.to_bits(), u[i].to_bits(), "torque {k} {n} vs trajectory.csv");
             }
         } else {
             assert_eq!(u, vec![0.0, 0.0], "the answer to the final sample is zero");

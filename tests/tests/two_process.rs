@@ -17,7 +17,7 @@ use runtime::ipc::IpcConfig;
 const CASE: [&str; 4] = ["--mass-scale", "1.25", "--inertia-scale", "1.25"];
 const REFERENCE_STEPS: usize = 50;
 const U_MAX: f64 = 4.0;
-/// Lockstep equality bound of the issue (the CSV has 9 decimals; the runs are bit-identical).
+/// Lockstep equality bound of the issue (the runs are bit-identical, and so are the CSVs).
 const EQUAL_TOL: f64 = 1e-9;
 
 struct Reference {
