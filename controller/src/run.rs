@@ -257,6 +257,9 @@ struct Session<'a> {
     run_id: u64,
     solve_rec: LatencyRecorder,
     step_rec: LatencyRecorder,
+    /// When each step of `step_rec`'s series received its state (CLOCK_MONOTONIC ns), for
+    /// series.csv; the same capacity, so no allocation on the loop.
+    step_stamps_ns: Vec<u64>,
     monitor: DeadlineMonitor,
     /// Tracking figures so far, in bounded memory (the rows themselves are in trajectory.csv).
     tracking: TrackingAccumulator,
@@ -323,6 +326,7 @@ impl<'a> Session<'a> {
             run_id: new_run_id(),
             solve_rec: LatencyRecorder::new(capacity),
             step_rec: LatencyRecorder::new(capacity),
+            step_stamps_ns: Vec::with_capacity(capacity),
             monitor: DeadlineMonitor::default(),
             tracking: TrackingAccumulator::new(config.simulation.period_s),
             law: Some(law),
@@ -545,6 +549,9 @@ impl<'a> Session<'a> {
         self.last_u = torque.u;
         if let Some(sent_ns) = self.publish(endpoint, torque, sample.seq, fault)? {
             self.step_rec.record_ns(sent_ns.saturating_sub(received_ns));
+            if self.step_stamps_ns.len() < self.step_stamps_ns.capacity() {
+                self.step_stamps_ns.push(received_ns);
+            }
         }
         // An async step without a completed solve reports zero: no solve to time.
         if !output.solve_time.is_zero() {
@@ -651,11 +658,12 @@ impl<'a> Session<'a> {
         flushed.map_err(|e| RunError::Io(format!("summary.json checkpoint: {e}")))?;
         // One row per answered step; with the async law solve_us holds the k-th completed
         // solve (fewer than the steps; empty beyond them) instead of cutting step_us short.
-        let mut series = String::from("step,solve_us,step_us\n");
+        let mut series = String::from("step,solve_us,step_us,state_recv_mono_ns\n");
         let (solves, steps) = (self.solve_rec.series_ns(), self.step_rec.series_ns());
         let cell = |v: Option<&u64>| v.map_or(String::new(), |ns| format!("{:.3}", *ns as f64 / 1e3));
         for k in 0..solves.len().max(steps.len()) {
-            series.push_str(&format!("{k},{},{}\n", cell(solves.get(k)), cell(steps.get(k))));
+            let stamp = self.step_stamps_ns.get(k).map_or(String::new(), u64::to_string);
+            series.push_str(&format!("{k},{},{},{stamp}\n", cell(solves.get(k)), cell(steps.get(k))));
         }
         for (name, text) in [
             ("solve_us.hist.txt", self.solve_rec.histogram_text("solve_us")),

@@ -286,6 +286,11 @@ fn realtime_at_time_scale_10_converges_and_reports_timing() {
     let series = Csv::read(&dir.join("controller/series.csv"));
     assert_eq!(series.rows.len() as u64, ctl_answered, "one series.csv row per answered step");
     assert_eq!(series.rows.iter().filter(|r| !r[series.col("solve_us")].is_empty()).count() as u64, solves);
+    // each step's state arrival, increasing, and the same stamps as trajectory.csv's rows
+    let stamps = series.f64s("state_recv_mono_ns");
+    assert!(stamps.windows(2).all(|w| w[0] < w[1]), "series.csv stamps not increasing");
+    let traj = Csv::read(&dir.join("controller/trajectory.csv"));
+    assert_eq!(stamps, traj.f64s("state_recv_mono_ns"), "series.csv and trajectory.csv stamp the same steps");
     check_stats("round_trip_us", &t["round_trip_us"], answered);
     check_stats("wakeup_jitter_us", &t["wakeup_jitter_us"], steps - skipped);
     check_stats("period_us", &t["period_us"], steps - skipped - 1);
