@@ -28,17 +28,8 @@ use shared::records::Percentiles;
 use shared::config::Formulation;
 use shared::model::IPHI;
 use lmi::formulation::model_error;
-use report::plots::{line_chart, Series, PALETTE};
 
-use crate::law::ControlOutput;
-use crate::records::StepRecord;
-
-/// What a step's accepted solve certifies: the ellipsoid e' Q^-1 e <= 1 and V = gamma e' Q^-1 e.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Certificate {
-    pub q: Matrix5<f64>,
-    pub gamma: f64,
-}
+use crate::law::{Certificate, ControlOutput};
 
 /// `(margin, required)` of one transition e0 -> e1 under input error u: margin =
 /// V(e1) - V(e0) + required, required = e0' Q1 e0 + u' R u. None when Q is not positive
@@ -541,43 +532,6 @@ pub fn observation(
         input_clamped: out.input_clamped,
         previous_applied,
     }
-}
-
-/// `assurance.png`: the relative decrease margin of every case (clipped to [-2, 2]: 0 is the
-/// certificate's bound, 1 no decrease at all), and `mass_estimate.png`: the estimated mass and
-/// inertia scales nominal beta / beta_hat and nominal alpha / alpha_hat.
-pub fn draw_figure(path: &std::path::Path, nominal: &shared::model::RobotParams, runs: &[(String, Vec<StepRecord>)]) -> Result<(), String> {
-    let series = |f: &dyn Fn(&StepRecord) -> Option<f64>| -> Vec<Series<'static>> {
-        runs.iter()
-            .enumerate()
-            .map(|(i, (name, recs))| Series {
-                label: name.clone(),
-                points: recs.iter().filter_map(|r| f(r).map(|v| (r.t, v))).collect(),
-                dashed: false,
-                color: &PALETTE[i % PALETTE.len()],
-            })
-            .collect()
-    };
-    line_chart(
-        path,
-        "Decrease margin / required decrease (<= 0: certificate holds)",
-        "t (s)",
-        "relative margin",
-        &series(&|r| r.assurance.relative_margin.map(|v| v.clamp(-2.0, 2.0))),
-        false,
-        false,
-    )?;
-    let mut scales = series(&|r| r.assurance.beta.map(|e| nominal.beta() / e.value));
-    for s in &mut scales {
-        s.label = format!("{} mass", s.label);
-    }
-    let mut inertia = series(&|r| r.assurance.alpha.map(|e| nominal.alpha() / e.value));
-    for s in &mut inertia {
-        s.label = format!("{} inertia", s.label);
-        s.dashed = true;
-    }
-    scales.extend(inertia);
-    line_chart(&path.with_file_name("mass_estimate.png"), "Estimated mass (solid) and inertia (dashed) scales", "t (s)", "x nominal", &scales, false, false)
 }
 
 #[cfg(test)]

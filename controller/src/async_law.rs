@@ -54,7 +54,7 @@ pub struct AsyncRhc {
     /// Gain in use, the step of the state it was solved for, and its gamma.
     gain: Option<(Matrix2x5<f64>, u64, f64)>,
     /// Q and gamma of the solve that produced `gain` (None for the initial gain).
-    certificate: Option<crate::assurance::Certificate>,
+    certificate: Option<crate::law::Certificate>,
     last_status: SolveStatus,
     step: u64,
     structural: Option<String>,
@@ -151,7 +151,7 @@ impl ControlLaw for AsyncRhc {
             iterations = done.outcome.iterations;
             if let Some((solution, f)) = done.outcome.accepted {
                 self.gain = Some((f, done.step, solution.gamma));
-                self.certificate = Some(crate::assurance::Certificate { q: solution.q, gamma: solution.gamma });
+                self.certificate = Some(crate::law::Certificate { q: solution.q, gamma: solution.gamma });
                 source = GainSource::Fresh;
             }
         }
@@ -191,7 +191,7 @@ impl ControlLaw for AsyncRhc {
         self.shared.slots.lock().unwrap_or_else(|p| p.into_inner()).budget = budget;
     }
 
-    fn certificate(&self) -> Option<crate::assurance::Certificate> {
+    fn certificate(&self) -> Option<crate::law::Certificate> {
         self.certificate
     }
 

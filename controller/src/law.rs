@@ -18,7 +18,13 @@ use lmi::formulation::{empty_problem, fill_problem, model_error, structural_infe
 use lmi::problem::{sym_sqrt, ProblemData};
 use lmi::solver::{solve_and_verify, LmiSolver, SolveStatus};
 
-use crate::assurance::Certificate;
+/// What a step's accepted solve certifies: the ellipsoid e' Q^-1 e <= 1 and V = gamma e' Q^-1 e
+/// (checked on line by [`crate::assurance`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Certificate {
+    pub q: Matrix5<f64>,
+    pub gamma: f64,
+}
 
 /// Where this step's gain came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -265,5 +265,43 @@ pub fn draw_figures(out: &Path, config: &Config, runs: &[(String, Vec<StepRecord
         xy.push(Series { label: "reference".into(), points: pts, dashed: true, color: &PALETTE[5] });
     }
     line_chart(&out.join("xy.png"), "Position trajectories", "x (m)", "y (m)", &xy, false, true)?;
-    crate::assurance::draw_figure(&out.join("assurance.png"), &config.nominal(), runs)
+    draw_assurance(&out.join("assurance.png"), &config.nominal(), runs)
 }
+
+/// `assurance.png`: the relative decrease margin of every case (clipped to [-2, 2]: 0 is the
+/// certificate's bound, 1 no decrease at all), and `mass_estimate.png`: the estimated mass and
+/// inertia scales nominal beta / beta_hat and nominal alpha / alpha_hat.
+fn draw_assurance(path: &std::path::Path, nominal: &shared::model::RobotParams, runs: &[(String, Vec<StepRecord>)]) -> Result<(), String> {
+    let series = |f: &dyn Fn(&StepRecord) -> Option<f64>| -> Vec<Series<'static>> {
+        runs.iter()
+            .enumerate()
+            .map(|(i, (name, recs))| Series {
+                label: name.clone(),
+                points: recs.iter().filter_map(|r| f(r).map(|v| (r.t, v))).collect(),
+                dashed: false,
+                color: &PALETTE[i % PALETTE.len()],
+            })
+            .collect()
+    };
+    line_chart(
+        path,
+        "Decrease margin / required decrease (<= 0: certificate holds)",
+        "t (s)",
+        "relative margin",
+        &series(&|r| r.assurance.relative_margin.map(|v| v.clamp(-2.0, 2.0))),
+        false,
+        false,
+    )?;
+    let mut scales = series(&|r| r.assurance.beta.map(|e| nominal.beta() / e.value));
+    for s in &mut scales {
+        s.label = format!("{} mass", s.label);
+    }
+    let mut inertia = series(&|r| r.assurance.alpha.map(|e| nominal.alpha() / e.value));
+    for s in &mut inertia {
+        s.label = format!("{} inertia", s.label);
+        s.dashed = true;
+    }
+    scales.extend(inertia);
+    line_chart(&path.with_file_name("mass_estimate.png"), "Estimated mass (solid) and inertia (dashed) scales", "t (s)", "x nominal", &scales, false, false)
+}
+

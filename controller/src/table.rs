@@ -923,10 +923,10 @@ impl ControlLaw for TableController {
 
     /// Entry `index`'s Q and gamma (with interpolation the applied gain blends two entries'
     /// gains, so the certificate is the smaller entry's, approximately).
-    fn certificate(&self) -> Option<crate::assurance::Certificate> {
+    fn certificate(&self) -> Option<crate::law::Certificate> {
         let found = self.last?;
         let entry = self.table.entries().get(found.index)?;
-        found.inside.then_some(crate::assurance::Certificate { q: entry.q, gamma: entry.gamma })
+        found.inside.then_some(crate::law::Certificate { q: entry.q, gamma: entry.gamma })
     }
 
     fn reference_at(&self, t: f64) -> ReferencePoint {
