@@ -150,6 +150,10 @@ pub struct AssuranceStep {
     pub alpha: Option<Estimate>,
     pub outside: bool,
     pub event: Option<VerdictEvent>,
+    /// `assurance.window` samples have now passed without a transition to check (consecutive
+    /// sequence numbers, the previous answer applied): from here on nothing is being judged
+    /// until one comes. Raised once per such stretch.
+    pub unchecked: bool,
 }
 
 /// One control step as the monitor needs it.
@@ -266,6 +270,16 @@ pub struct AssuranceSummary {
     pub first_detection_cause: Option<OutsideCause>,
     pub outside_steps: u64,
     pub outside_at_end: bool,
+    /// Samples observed, and the transitions among them the monitor could use (consecutive
+    /// sequence numbers with the previous answer applied). A rig that never publishes
+    /// consecutive samples, or a loop that holds all the time, gives none: nothing is then
+    /// checked, and `unchecked_stretches` says so.
+    pub observed_samples: u64,
+    pub transitions: u64,
+    /// Stretches of at least `assurance.window` samples without a transition, and the longest
+    /// such stretch (samples).
+    pub unchecked_stretches: u64,
+    pub longest_unchecked_samples: u64,
 }
 
 /// What `controller run` does when `outside_design` is raised.
@@ -325,6 +339,11 @@ pub struct AssuranceMonitor {
     outside_steps: u64,
     last_beta: Option<Estimate>,
     last_alpha: Option<Estimate>,
+    observed: u64,
+    transitions: u64,
+    since_transition: u64,
+    unchecked_stretches: u64,
+    longest_unchecked: u64,
 }
 
 impl AssuranceMonitor {
@@ -357,6 +376,11 @@ impl AssuranceMonitor {
             outside_steps: 0,
             last_beta: None,
             last_alpha: None,
+            observed: 0,
+            transitions: 0,
+            since_transition: 0,
+            unchecked_stretches: 0,
+            longest_unchecked: 0,
             cfg,
         }
     }
@@ -389,6 +413,20 @@ impl AssuranceMonitor {
         // samples since the previous observation (a new plant run starts the count again)
         let samples = previous.map_or(1, |p| obs.seq.wrapping_sub(p.seq).clamp(1, 64));
         let transition = previous.filter(|p| obs.previous_applied && obs.seq == p.seq.wrapping_add(1));
+        self.observed += 1;
+        if transition.is_some() {
+            self.transitions += 1;
+            self.since_transition = 0;
+        } else {
+            let window = u64::from(self.cfg.window);
+            let before = self.since_transition;
+            self.since_transition += samples;
+            self.longest_unchecked = self.longest_unchecked.max(self.since_transition);
+            if before < window && self.since_transition >= window {
+                self.unchecked_stretches += 1;
+                step.unchecked = true;
+            }
+        }
         let mut decrease_judged = None;
         if let Some(p) = transition {
             // v and omega under zero-order hold: exact slopes beta and alpha.
@@ -487,6 +525,10 @@ impl AssuranceMonitor {
             first_detection_cause: self.first.map(|f| f.2),
             outside_steps: self.outside_steps,
             outside_at_end: self.outside,
+            observed_samples: self.observed,
+            transitions: self.transitions,
+            unchecked_stretches: self.unchecked_stretches,
+            longest_unchecked_samples: self.longest_unchecked,
         }
     }
 }
@@ -703,6 +745,32 @@ mod tests {
         let s = stuck(&mut AssuranceMonitor::new(&config), 400, |_| false, |k| (k / 2) * (m / n + 1) * 2 + k % 2);
         assert!(s.decrease_violations >= 150, "{s:?}");
         assert_eq!(s.outside_design_events, 0, "{s:?}");
+    }
+
+    #[test]
+    fn a_rig_that_never_publishes_consecutive_samples_is_reported_unchecked() {
+        let config = Config::default();
+        let m = config.assurance.window as u64;
+        // every other sequence number: no transition, nothing judged, however far outside
+        let mut monitor = AssuranceMonitor::new(&config);
+        let mut flagged = Vec::new();
+        for k in 0..100u64 {
+            let step = monitor.observe(k as f64 * 0.2, &obs(2 * k, State::zeros(), Input::new(1.0, 1.0), None));
+            if step.unchecked {
+                flagged.push(2 * k);
+            }
+        }
+        let s = monitor.summary();
+        assert_eq!((s.observed_samples, s.transitions, s.checked_steps, s.outside_design_events), (100, 0, 0, 0), "{s:?}");
+        // once per stretch: the first observation counts one sample, every later one two
+        assert_eq!(s.unchecked_stretches, 1, "{s:?}");
+        assert_eq!(flagged, vec![m], "flagged when the stretch reached {m} samples");
+        assert_eq!(s.longest_unchecked_samples, 1 + 2 * 99);
+        // consecutive samples: every one after the first is a transition, no stretch
+        let mut monitor = AssuranceMonitor::new(&config);
+        drive(&mut monitor, 0.1, 1.0, 100, 0);
+        let s = monitor.summary();
+        assert_eq!((s.transitions, s.unchecked_stretches), (99, 0), "{s:?}");
     }
 
     #[test]

@@ -537,6 +537,10 @@ impl<'a> Session<'a> {
             Some(VerdictEvent::Cleared) => self.event("outside_design_cleared", "", sample.seq, received_ns),
             None => {}
         }
+        if assurance.unchecked {
+            self.event("assurance_unchecked", "no transition to check", sample.seq, received_ns);
+            eprintln!("controller: run-time assurance: {} samples up to step {} without a transition to check (consecutive sequence numbers, answer applied)", self.config.assurance.window, sample.seq);
+        }
         self.last_answer_from_law = !self.outside_safe;
         if self.outside_safe {
             let u = self.safe_input.input(&z);
