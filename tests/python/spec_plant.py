@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """A lockstep plant written from docs/contract.md alone, with iceoryx2's own Python bindings
 and the standard library: it does not import the project's package (labmate_rig). The paper's
-scenario; usage: spec_plant.py PREFIX [DURATION_S]. Prints the largest ||u|| applied and the
-number of answers; exit 0 when every sample was answered."""
+scenario; usage: spec_plant.py PREFIX [DURATION_S [EVERY]]. With EVERY = n it publishes only
+every n-th period's state (and the final one), holding the last input over the others, as a
+rig driver sampling at a lower rate would. Prints the largest ||u|| applied and the number of
+answers; exit 0 when every published sample was answered."""
 
 import ctypes
 import math
@@ -41,6 +43,7 @@ class TorqueSample(ctypes.Structure):
 LOCKSTEP, FINAL = 1 << 4, 1 << 2
 prefix = sys.argv[1]
 duration = float(sys.argv[2]) if len(sys.argv) > 2 else 20.0
+every = int(sys.argv[3]) if len(sys.argv) > 3 else 1
 
 cfg = iox.config.default()
 cfg.global_cfg.prefix = iox.FileName.new(f"lm{len(prefix)}_{prefix}_")
@@ -98,6 +101,10 @@ run_id = int.from_bytes(os.urandom(8), "little") | 1
 z, u, max_u, answered = [4.0, 2.0, -math.pi / 3, 0.0, 0.0], [0.0, 0.0], 0.0, 0
 steps = math.ceil(duration / 0.1 - 1e-9)
 for k in range(steps + 1):
+    if k % every and k != steps:
+        for _ in range(10):
+            z = rk4(z, u, 0.01)
+        continue
     s = StateSample(seq=k, plant_run_id=run_id, plant_time_s=k * 0.1, z=(ctypes.c_double * 5)(*z),
                     flags=LOCKSTEP | (FINAL if k == steps else 0), contract_version=1)
     s.send_mono_ns = time.clock_gettime_ns(time.CLOCK_MONOTONIC)

@@ -83,3 +83,23 @@ def test_python_plant_in_realtime_accounts_for_every_period(binaries, procs, tmp
     assert s["torques_above_umax"] == 0
     # the controller answered every sample it got, the plant applied the in-time ones
     assert s["answered"] >= p["answered"]
+
+
+def test_a_rig_publishing_every_other_period_is_reported_unchecked_by_the_assurance(binaries, procs, tmp_path):
+    # no two consecutive sequence numbers: the run-time assurance has no transition to check,
+    # raises nothing, and says so (summary and event) instead of staying silent
+    prefix = unique_prefix("every2")
+    ctl = procs("controller", controller_run(binaries, prefix, tmp_path / "ctl"))
+    plant = procs("spec_plant", [PYTHON, SPEC_PLANT, prefix, "20", "2"])
+    assert plant.finish(120) == 0, plant.describe()
+    assert ctl.finish(60) == 0, ctl.describe()
+    assert "answered 100" in plant.stdout()
+    s = read_json(tmp_path / "ctl" / "summary.json")
+    a = s["tracking"]["assurance"]
+    # samples 0, 2, ..., 198 (the final one, 200, is acknowledged, not a control step)
+    assert (a["observed_samples"], a["transitions"], a["checked_steps"]) == (100, 0, 0), a
+    assert a["unchecked_stretches"] == 1 and a["longest_unchecked_samples"] >= 199, a
+    assert a["outside_design_events"] == 0, a
+    kinds = [e["kind"] for e in s["faults"]["events"]]
+    assert kinds.count("assurance_unchecked") == 1, kinds
+    assert "without a transition to check" in ctl.stderr(), ctl.describe()
