@@ -148,6 +148,9 @@ pub(crate) fn spawn_presence_thread<T: Send + 'static>(cfg: IpcConfig, node: &'s
         .expect("spawning the presence thread");
 }
 
+/// The bridge's forwarding loop. One piece: local samples out, remote frames in, the link's
+/// presence and the checkpoint are one wait loop whose branches share the endpoint and the
+/// counters; the per-frame work itself is in the functions it calls.
 pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>) {
     // the output directory first: a bridge that cannot leave a summary does not start
     if let Err(e) = std::fs::create_dir_all(&s.out) {

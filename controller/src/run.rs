@@ -409,6 +409,9 @@ impl<'a> Session<'a> {
         endpoint.publish_torque(&torque).map(Some).map_err(RunError::Ipc)
     }
 
+    /// One state sample: accept or refuse it, update the law, publish the answer, record.
+    /// One piece: the order (check before solve, publish before recording, the assurance's
+    /// action on the answer itself) is what the timing and safety claims rest on.
     fn handle(&mut self, endpoint: &mut ControllerEndpoint, sample: StateSample, received_ns: u64) -> Result<Handled, RunError> {
         let origin = endpoint.last_origin();
         if self.plant_run != Some(sample.plant_run_id) && sample.check_contract().is_ok() {

@@ -214,6 +214,10 @@ fn main() -> ExitCode {
     }
 }
 
+/// The plant process from the command line to its exit code. One piece: it is the fixed
+/// order of start-up (validate, claim --out, real-time setup, endpoint, wait for the
+/// controller), the loop, and the summary written on every path out; each early exit writes
+/// the summary of what it got to, which needs the same locals.
 fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
     let config = resolve(cli)?;
     // NOTIFY_SOCKET and WATCHDOG_USEC are inputs too: unusable ones are refused here, not

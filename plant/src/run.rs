@@ -376,6 +376,10 @@ impl<S: RowSink> Loop<'_, S> {
     /// Publishes sample k (applying an injected fault), waits until `rt_deadline` (realtime)
     /// or the lockstep watchdog (lockstep; one wall-clock period in the safe state), applies
     /// the answer, the hold policy or the safe state, integrates.
+    ///
+    /// One piece: it is one period of the loop, read top to bottom in the order the period
+    /// happens (publish, wait, judge the answer, apply, integrate, log); that order is the
+    /// safety argument.
     fn serve(&mut self, k: u64, rt_deadline: Option<u64>, jitter_ns: Option<u64>) -> Result<Served, String> {
         // due at k, or scheduled in periods an overrun skipped (not lost to the overrun)
         let fault = self.fault_schedule.fire(k);
@@ -615,6 +619,9 @@ impl<S: RowSink> Loop<'_, S> {
 /// Runs the loop until all steps ran, a stop is requested, or the controller is lost.
 /// The controller must already be present (see `PlantEndpoint::wait_for_controller`).
 /// `Err`: an IPC or I/O failure (message says which).
+///
+/// One piece: the schedule (absolute deadlines, skipped periods integrated under hold, the
+/// final sample) is one loop whose per-period decisions depend on the previous period's.
 pub fn run(
     ep: &mut PlantEndpoint,
     plant: &mut Plant,

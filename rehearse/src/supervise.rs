@@ -233,6 +233,10 @@ fn spawn_waiter(tx: &mpsc::Sender<()>, pid: i32) {
 /// `grace` to finish; once every process but the services has ended, stops the services;
 /// escalates to SIGKILL 10 s after a stop. Carries out `crash` if given. Returns the
 /// forwarded signal, if any, and the crash report.
+///
+/// One piece: it is the supervisor's single wait loop, and each branch (stop forwarded, a
+/// failure, a completion, the crash's kill and restart, the escalation) changes what the
+/// others do next; split up, the order of those reactions within one tick would be hidden.
 pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>>, live: &mut crate::status::Live) -> (Option<i32>, Option<CrashReport>) {
     let (tx, rx) = mpsc::channel::<()>();
     for p in procs.iter() {

@@ -427,7 +427,7 @@ impl Config {
     /// 1e-308 kg or a period of 1e-300 s is accepted by the arithmetic but makes the gains
     /// infinite and the run meaningless. Derived quantities (beta, alpha and their intervals,
     /// the watchdog's time, the bound left for u_e) are checked too, under the key the user
-    /// wrote.
+    /// wrote. One piece: it is the list of checks, one per key, in the file's order.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let r = &self.robot;
         within("robot.mass_kg", r.mass_kg, 1e-3, 1e6)?;

@@ -557,6 +557,8 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
     Ok(a)
 }
 
+/// Every measurement of `controller bench`, in order. One piece: the phases share the
+/// closed-loop states and each is a few lines calling its own function.
 pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, String> {
     std::fs::create_dir_all(&opts.out).map_err(|e| format!("--out {}: {e}", opts.out.display()))?;
     let say = |line: std::fmt::Arguments| {
