@@ -26,6 +26,7 @@ mod outputs;
 mod report_md;
 mod record;
 mod scenario;
+mod screen;
 mod status;
 mod supervise;
 mod two_host;
@@ -150,7 +151,7 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
     runtime::background::write_atomic(path, text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn exit_code_of(s: Option<ExitStatus>) -> Value {
+pub(crate) fn exit_code_of(s: Option<ExitStatus>) -> Value {
     use std::os::unix::process::ExitStatusExt;
     match s {
         Some(s) => match (s.code(), s.signal()) {
@@ -159,21 +160,6 @@ fn exit_code_of(s: Option<ExitStatus>) -> Value {
             _ => Value::Null,
         },
         None => Value::Null,
-    }
-}
-
-fn num(v: &Value) -> String {
-    match v.as_f64() {
-        Some(x) if x.abs() >= 1e5 => format!("{x:.0}"),
-        Some(x) => format!("{x:.1}"),
-        None => "-".into(),
-    }
-}
-
-fn opt_num(v: Option<&Value>, prec: usize, unit: &str) -> String {
-    match v.and_then(Value::as_f64) {
-        Some(x) => format!("{x:.prec$}{unit}"),
-        None => "-".into(),
     }
 }
 
@@ -665,161 +651,27 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let plot_errors = if cli.no_plots { Vec::new() } else { draw(out, &final_plant_dir, &final_ctl_dir, realtime, &config) };
 
     // ---- report: on stdout, and the same lines in report.md ----
-    let mut screen = String::new();
-    macro_rules! say {
-        ($($arg:tt)*) => {{
-            let line = format!($($arg)*);
-            println!("{line}");
-            screen.push_str(&line);
-            screen.push('\n');
-        }};
-    }
-    println!();
-    let t = |k: &str| summary.get(k);
-    let codes = |ps: &[&Proc]| ps.iter().map(|p| exit_code_of(p.status).to_string()).collect::<Vec<_>>().join(", then ");
-    say!(
-        "  processes    plant: exit {} ({})   controller: exit {} ({})   wall {:.1} s",
-        codes(&plants),
-        get(&plant_sum, "outcome").as_str().unwrap_or("no summary"),
-        codes(&ctls),
-        get(&ctl_sum, "outcome").as_str().unwrap_or("no summary"),
-        wall_s
-    );
-    say!(
-        "  tracking     gamma0 {}  settle {}  final error {}  max |u| {} (u_max {})  fallback steps {}  open-loop answers {} (safe-state commands {})",
-        opt_num(t("gamma0"), 3, ""),
-        opt_num(t("settle_time_s"), 1, " s"),
-        t("final_position_error_m").and_then(Value::as_f64).map_or("-".into(), |e| format!("{e:.2e} m")),
-        opt_num(t("max_input_norm"), 3, ""),
-        config.limits.u_max,
-        t("fallback_steps").map_or("-".into(), |v| v.to_string()),
-        t("open_loop_answers").map_or("-".into(), |v| v.to_string()),
-        t("safe_state_commands").map_or("-".into(), |v| v.to_string()),
-    );
-    let dm = summary.get("deadline_misses").cloned().unwrap_or(Value::Null);
-    let dmv = |k: &str| dm.get(k).map_or("-".into(), |v| v.to_string());
-    say!(
-        "  deadline     budget {}  misses: budget_exceeded {} solver_failure {} infeasible {} verification_failed {} no_gain {}; longest streak {}",
-        opt_num(t("solve_budget_ms"), 1, " ms").replace('-', "none"),
-        dmv("budget_exceeded"),
-        dmv("solver_failure"),
-        dmv("infeasible"),
-        dmv("verification_failed"),
-        dmv("no_gain"),
-        t("longest_miss_streak").map_or("-".into(), |v| v.to_string())
-    );
-    let pv = |k: &str| summary.get(k).map_or("-".into(), |v| v.to_string());
-    say!(
-        "  plant        answered {}/{}  late {}  held {}  rejected {}  open-loop {}  stale {}  skipped periods {}",
-        pv("plant_answered"),
+    let screen = screen::report(&screen::Inputs {
+        cli,
+        config: &config,
+        summary: &summary,
+        timing: &timing,
+        faults: &faults,
+        plant_sum: &plant_sum,
+        ctl_sum: &ctl_sum,
+        plants: &plants,
+        ctls: &ctls,
+        wall_s,
         steps,
-        pv("late_torques"),
-        pv("hold_steps"),
-        pv("rejected_torques"),
-        pv("plant_open_loop_answers"),
-        pv("stale_torques"),
-        pv("skipped_periods")
-    );
-    let fv = |k: &str| faults.get(k).map_or("-".into(), |v| v.to_string());
-    say!(
-        "  faults       {}: watchdog trips {}  safe-state steps {}  max detect {} ms  reconnects {}  controller lost {}  plant lost {}  rejected {}  above u_max {}",
-        cli.fault.map_or("none injected", |f| f.name()),
-        fv("watchdog_trips"),
-        fv("safe_state_steps"),
-        opt_num(faults.get("max_detect_ms"), 1, ""),
-        fv("reconnects"),
-        fv("controller_lost"),
-        fv("plant_lost"),
-        faults["rejected_samples"].as_object().map_or(0, |o| o.values().filter_map(Value::as_u64).sum::<u64>()),
-        fv("torques_above_umax"),
-    );
-    if let Some(r) = &crash_report {
-        let restarted = faults.pointer("/kill/restarted_after_ms").and_then(Value::as_f64);
-        let detect = faults.pointer("/kill/kill_to_safe_state_ms").and_then(Value::as_f64);
-        let lost = faults.pointer("/kill/kill_to_plant_lost_ms").and_then(Value::as_f64);
-        let link = r.victim == "link";
-        say!(
-            "               {} {} at step {}{}{}",
-            r.victim,
-            if link { "cut" } else { "killed" },
-            r.rows_at_kill,
-            restarted.map_or(if link { ", not restored".into() } else { ", not restarted".into() }, |ms| format!(", {} after {ms:.0} ms", if link { "restored" } else { "restarted" })),
-            detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the {}", if link { "cut" } else { "kill" })),
-        );
-        if let Some(ms) = lost {
-            say!("               the controller declared its plant lost {ms:.1} ms after the {}", if link { "cut" } else { "kill" });
-        }
-        if let Some(n) = &r.note {
-            say!("               {n}");
-        }
-    }
-    if let (Some(h), Some(two)) = (&hosts, summary.get("two_host")) {
-        let side = |k: &str| two.get(k).cloned().unwrap_or(Value::Null);
-        let (a, b) = (side("plant_side"), side("controller_side"));
-        let ud = |v: &Value| format!("{}/{}", get(v, "remote_bridge_ups"), get(v, "remote_bridge_downs"));
-        say!(
-            "  two hosts    {} via {} ({}), lease {} ms; link ups/downs seen by A {} B {}; {}; frames A->B {} B->A {} (gaps {} / {})",
-            h.layout,
-            h.endpoint,
-            h.transport,
-            cli.bridge_lease_ms,
-            ud(&a),
-            ud(&b),
-            {
-                let ms = |v: &Value| {
-                    get(v, "loss_detect_ms").as_array().map_or_else(Vec::new, |l| l.iter().filter_map(Value::as_f64).map(|ms| format!("{ms:.0}")).collect::<Vec<_>>())
-                };
-                let (la, lb) = (ms(&a), ms(&b));
-                if la.is_empty() && lb.is_empty() {
-                    "no loss of link".to_string()
-                } else {
-                    format!("loss reported after the last frame: A [{}] ms, B [{}] ms", la.join(", "), lb.join(", "))
-                }
-            },
-            get(&a, "frames_sent"),
-            get(&b, "frames_sent"),
-            get(&b, "frame_gaps"),
-            get(&a, "frame_gaps"),
-        );
-    }
-    say!("  timing (us)  {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "", "n", "min", "mean", "p50", "p90", "p99", "p99.9", "max");
-    let mut row = |name: &str, v: &Value| {
-        let f = |k: &str| num(v.get(k).unwrap_or(&Value::Null));
-        say!(
-            "               {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
-            name,
-            v.get("n").map_or("-".into(), |n| n.to_string()),
-            f("min"),
-            f("mean"),
-            f("p50"),
-            f("p90"),
-            figures::percentile_cell(v, 0.99, f("p99")),
-            figures::percentile_cell(v, 0.999, f("p999")),
-            f("max")
-        );
-    };
-    for (name, _) in TIMING {
-        if let Some(v) = timing.get(name) {
-            row(name, v);
-        }
-    }
-    if let Some(b) = timing.get("bridge") {
-        for (side, key, label) in two_host::BRIDGE_TIMING {
-            if let Some(v) = b.get(side).and_then(|s| s.get(key)).filter(|v| v.is_object()) {
-                row(label, v);
-            }
-        }
-    }
-    if let Some(note) = figures::percentile_note(&timing) {
-        say!("{note}");
-    }
-    say!("  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm, *.png; plant/ and controller/ hold each process's own", out.display());
-    if let Some(r) = &recording {
-        say!("  recording    {} (recorder exit {}); replay: controller replay {} --config {}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), config_path.display());
-    }
-    for v in &verdicts {
-        say!("  criterion    {:<40} {:>12}  {}", v.criterion.to_string(), v.value.map_or("absent".into(), |x| format!("{x}")), if v.pass { "pass" } else { "FAIL" });
-    }
+        crash_report: crash_report.as_ref(),
+        hosts: hosts.as_ref(),
+        out,
+        recording: recording.as_ref(),
+        config_path: &config_path,
+        verdicts: &verdicts,
+    });
+    println!();
+    print!("{screen}");
     for e in &plot_errors {
         eprintln!("rehearse: figure: {e}");
     }
@@ -847,7 +699,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let mut code = if let Some(sig) = signalled {
         (128 + sig).min(255) as u8
     } else if !all_ok || !problems.is_empty() {
-        eprintln!("rehearse: FAILED (plant {}, controller {})", codes(&plants), codes(&ctls));
+        eprintln!("rehearse: FAILED (plant {}, controller {})", screen::exit_codes(&plants), screen::exit_codes(&ctls));
         // a child that rejected its arguments or configuration makes it bad input
         let exited = |code: i32| procs.iter().any(|p| p.status.and_then(|s| s.code()) == Some(code));
         if exited(2) {
