@@ -27,6 +27,7 @@ mod report_md;
 mod record;
 mod scenario;
 mod screen;
+mod summary;
 mod status;
 mod supervise;
 mod two_host;
@@ -476,8 +477,6 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let wall_s = started.elapsed().as_secs_f64();
     let of_role = |role: &str| procs.iter().filter(|p| p.role == role).collect::<Vec<&Proc>>();
     let (plants, ctls) = (of_role("plant"), of_role("controller"));
-    let last_status = |ps: &[&Proc]| ps.last().and_then(|p| p.status);
-    let (plant_status, ctl_status) = (last_status(&plants), last_status(&ctls));
     let final_plant_dir = plants.last().map_or(plant_dir.clone(), |p| p.out.clone());
     let final_ctl_dir = ctls.last().map_or(ctl_dir.clone(), |p| p.out.clone());
 
@@ -512,65 +511,8 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         }
     };
 
-    let mut summary = Map::new();
-    let first_tracking = ctl_sums.iter().find_map(|c| c.get("tracking").and_then(Value::as_object).cloned());
-    if let Some(t) = &first_tracking {
-        let t = match (&traj_text, ctls.len() > 1) {
-            // a restarted controller: the tracking keys over both processes' rows
-            (Some(text), true) => merge::tracking_from_csv(text, t),
-            _ => t.clone(),
-        };
-        for (k, v) in t {
-            summary.insert(k, v);
-        }
-    }
-    // the controller does not know the true parameters; the plant does
-    summary.insert("mass_scale".into(), json!(cli.mass_scale));
-    summary.insert("inertia_scale".into(), json!(cli.inertia_scale));
-    summary.insert("mode".into(), json!(if realtime { "realtime" } else { "lockstep" }));
-    summary.insert("time_scale".into(), json!(if realtime { cli.time_scale } else { 1.0 }));
-    summary.insert("gain_update".into(), json!(match gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" }));
-    summary.insert("solve_budget_ms".into(), get(&ctl_sum, "solve_budget_ms"));
-    summary.insert("hold".into(), json!(cli.hold));
-    summary.insert("prefix".into(), json!(prefix));
     let bridge_runs = |role: &str| procs.iter().filter(|p| p.role == role).map(|p| two_host::BridgeRun { dir: &p.out, killed: p.killed_by_us }).collect::<Vec<_>>();
     let bridge_merge = hosts.as_ref().map(|h| two_host::merge(h, cli.bridge_lease_ms, &bridge_runs(PLANT_SIDE), &bridge_runs(CONTROLLER_SIDE), &mut problems));
-    if let Some((two, _)) = &bridge_merge {
-        summary.insert("two_host".into(), two.clone());
-    }
-    let over = |sums: &[Value], k: &str| sums.iter().map(|v| get(v, k)).collect::<Vec<Value>>();
-    // counters add up over the processes of a role; extremes take the largest
-    for k in ["deadline_misses", "solved_over_budget", "answered", "duplicate_samples", "clamped_steps", "open_loop_answers", "safe_state_commands"] {
-        summary.insert(k.into(), merge::sum(&over(&ctl_sums, k)));
-    }
-    for k in ["longest_miss_streak", "worst_solve_us"] {
-        summary.insert(k.into(), merge::max(&over(&ctl_sums, k)));
-    }
-    summary.insert("worst_solve_step".into(), get(&ctl_sum, "worst_solve_step"));
-    for (k, to) in [
-        ("late_torques", "late_torques"),
-        ("hold_steps", "hold_steps"),
-        ("rejected_torques", "rejected_torques"),
-        ("open_loop_answers", "plant_open_loop_answers"),
-        ("rejected_by_cause", "rejected_torques_by_cause"),
-        ("stale_torques", "stale_torques"),
-        ("overruns", "overruns"),
-        ("skipped_periods", "skipped_periods"),
-        ("published", "plant_published"),
-        ("answered", "plant_answered"),
-        ("periods_integrated", "plant_periods_integrated"),
-    ] {
-        summary.insert(to.into(), merge::sum(&over(&plant_sums, k)));
-    }
-    for (k, to) in [
-        ("final_answered", "plant_final_answered"),
-        ("final_time_s", "plant_final_time_s"),
-        ("final_state", "plant_final_state"),
-        ("hot_path", "plant_hot_path"),
-        ("final_position_error_m", "plant_final_position_error_m"),
-    ] {
-        summary.insert(to.into(), get(&plant_sum, k));
-    }
     let injection = merge::Injection {
         scenario: cli.fault.map(|f| f.name()),
         into: cli.fault.map(|f| match f.target() {
@@ -585,32 +527,23 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         plant_detect_bound_ms: derived.plant_detect_bound_ms(realtime),
         controller_detect_bound_ms: derived.controller_detect_bound_ms(),
     };
-    let faults = merge::faults(&injection, &plant_sums, &ctl_sums);
-    summary.insert("rejected_samples".into(), faults["rejected_samples"].clone());
-    summary.insert("torques_above_umax".into(), faults["torques_above_umax"].clone());
-    summary.insert("faults".into(), faults.clone());
-    summary.insert("exit_codes".into(), json!({"plant": exit_code_of(plant_status), "controller": exit_code_of(ctl_status)}));
-    let mut all_codes = json!({
-        "plant": plants.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
-        "controller": ctls.iter().map(|p| exit_code_of(p.status)).collect::<Vec<_>>(),
+    let (mut summary, faults) = summary::merged(&summary::Runs {
+        cli,
+        realtime,
+        gain_update,
+        prefix: &prefix,
+        procs: &procs,
+        plants: &plants,
+        ctls: &ctls,
+        plant_sums: &plant_sums,
+        ctl_sums: &ctl_sums,
+        traj_text: traj_text.as_deref(),
+        two_host: bridge_merge.as_ref().map(|(two, _)| two),
+        injection: &injection,
+        recording: recording.as_ref(),
+        wall_s,
+        bridges: hosts.is_some(),
     });
-    if hosts.is_some() {
-        all_codes["bridges"] = procs.iter().filter(|p| p.service).map(|p| json!({"role": p.role, "instance": p.instance, "exit": exit_code_of(p.status)})).collect();
-    }
-    summary.insert("exit_codes_all".into(), all_codes);
-    if let Some(r) = &recording {
-        summary.insert("recording".into(), r.clone());
-    }
-    summary.insert("outcomes".into(), json!({"plant": get(&plant_sum, "outcome"), "controller": get(&ctl_sum, "outcome")}));
-    summary.insert("rt".into(), json!({"plant": get(&plant_sum, "rt"), "controller": get(&ctl_sum, "rt")}));
-    summary.insert(
-        "process_dirs".into(),
-        json!({
-            "plant": plants.iter().map(|p| p.out.display().to_string()).collect::<Vec<_>>(),
-            "controller": ctls.iter().map(|p| p.out.display().to_string()).collect::<Vec<_>>(),
-        }),
-    );
-    summary.insert("wall_time_s".into(), json!(wall_s));
 
     let mut timing = Map::new();
     for (name, src) in TIMING {
