@@ -4,6 +4,9 @@
 //! controller process of the two-process loop), `replay` (a recording through this build's law),
 //! `print-config`.
 
+mod bench;
+mod run;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -308,7 +311,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let opts = controller::run::RunOptions {
+    let opts = run::RunOptions {
         prefix: args.prefix.clone(),
         iceoryx2_root: args.iceoryx2_root.clone().or_else(|| config.ipc.root_dir.as_ref().map(PathBuf::from)),
         wait: match args.wait {
@@ -327,9 +330,9 @@ fn run_controller(args: RunArgs) -> ExitCode {
         faults: args.faults.clone(),
         on_outside_design: args.on_outside_design,
     };
-    match controller::run::run(&config, &opts) {
+    match run::run(&config, &opts) {
         Ok(end) => {
-            if end == controller::run::RunEnd::NoPlant {
+            if end == run::RunEnd::NoPlant {
                 eprintln!("controller run: no plant appeared on prefix {:?} within {} s", args.prefix, args.plant_timeout_s);
             }
             ExitCode::from(end.exit_code())
@@ -370,7 +373,7 @@ fn bench(args: BenchArgs) -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    let opts = controller::bench::BenchOptions {
+    let opts = bench::BenchOptions {
         out: args.out.clone(),
         states: args.states,
         solvers: args.solvers.clone(),
@@ -379,9 +382,9 @@ fn bench(args: BenchArgs) -> ExitCode {
         exe,
         display: report::progress::Display::for_stderr(args.quiet),
     };
-    match controller::bench::run_bench(&config, &opts) {
+    match bench::run_bench(&config, &opts) {
         Ok(report) => {
-            print!("{}", controller::bench::table_text(&report));
+            print!("{}", bench::table_text(&report));
             println!("
 wrote {}/bench.json and bench.txt", args.out.display());
             ExitCode::SUCCESS
@@ -576,8 +579,8 @@ fn main() -> ExitCode {
         Command::Table(args) => build_table(args),
         Command::Bench(args) => bench(args),
         Command::Campaign(args) => controller::campaign::args::command(args),
-        Command::BenchEcho { prefix, wait } => report_exit(controller::bench::echo_peer(&prefix, &wait)),
-        Command::BenchUdsEcho { path, wait } => report_exit(controller::bench::uds_echo_peer(&path, &wait)),
+        Command::BenchEcho { prefix, wait } => report_exit(bench::echo_peer(&prefix, &wait)),
+        Command::BenchUdsEcho { path, wait } => report_exit(bench::uds_echo_peer(&path, &wait)),
         Command::Replay(args) => replay(args),
         Command::PrintConfig(args) => match args.resolve() {
             Ok(config) => {

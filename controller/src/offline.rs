@@ -305,3 +305,25 @@ fn draw_assurance(path: &std::path::Path, nominal: &shared::model::RobotParams, 
     line_chart(&path.with_file_name("mass_estimate.png"), "Estimated mass (solid) and inertia (dashed) scales", "t (s)", "x nominal", &scales, false, false)
 }
 
+/// Builds the law before any plant connects, seeding its gain if asked (`controller run` and
+/// `controller replay` build it the same way). Returns the law and whether the start-up solve gave a gain (None:
+/// not attempted).
+pub fn build_law(config: &Config, choice: &LawChoice, seed: bool) -> Result<(Box<dyn ControlLaw>, Option<bool>), String> {
+    let mut law = choice.make(config, None)?;
+    let mut seeded = None;
+    if seed && choice.law == LawKind::Online {
+        let z0 = config.simulation.initial_state();
+        let start = std::time::Instant::now();
+        let spec = crate::law::model_spec(config, choice.formulation, choice.vertices);
+        let gain = crate::law::initial_gain(config, &spec, make_solver(choice.solver).as_mut(), 0.0, &z0);
+        seeded = Some(gain.is_some());
+        match gain {
+            Some(f) => {
+                law.set_initial_gain(f);
+                eprintln!("controller: initial gain solved for the configured z(0) in {:.1} ms", start.elapsed().as_secs_f64() * 1e3);
+            }
+            None => eprintln!("controller: no initial gain for the configured z(0) (problem not solved); steps fall back to u = u_d until one is"),
+        }
+    }
+    Ok((law, seeded))
+}

@@ -172,7 +172,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
         }
         if controller_run != Some(t.controller_run_id) {
             // a new controller process: a fresh law, as it had
-            let (mut fresh, _) = crate::run::build_law(config, &opts.law, opts.seed).map_err(|e| ReplayError::Law(e.to_string()))?;
+            let (mut fresh, _) = crate::offline::build_law(config, &opts.law, opts.seed).map_err(ReplayError::Law)?;
             fresh.set_budget(opts.solve_budget);
             law = Some(fresh);
             controller_run = Some(t.controller_run_id);
@@ -181,7 +181,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
         let out = law.as_mut().expect("built above").update(s.plant_time_s, &State::from_column_slice(&s.z));
         let replayed = [out.u[0], out.u[1]];
         report.compared += 1;
-        if crate::run::verdict_of(&out) != t.verdict {
+        if crate::deadline::verdict_of(&out) != t.verdict {
             report.verdict_mismatches += 1;
         }
         let du = abs_du(replayed, t.u);

@@ -25,11 +25,11 @@ use shared::safe_state::SafeInput;
 use runtime::{notify, signals};
 use shared::timing::{LatencyRecorder, LatencyStats};
 
-use crate::law::{ControlLaw, ControlOutput, GainSource};
-use crate::offline::{make_solver, LawChoice};
-use crate::assurance::{observation, AssuranceMonitor, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
-use crate::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
-use lmi::solver::SolveStatus;
+use controller::deadline::{verdict_of, DeadlineMisses, DeadlineMonitor};
+use controller::law::ControlLaw;
+use controller::offline::{build_law, LawChoice};
+use controller::assurance::{observation, AssuranceMonitor, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
+use controller::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 
 pub struct RunOptions {
     pub prefix: String,
@@ -90,78 +90,6 @@ impl RunEnd {
             RunEnd::Failed => 1,
             RunEnd::OutsideDesign => OUTSIDE_DESIGN_EXIT_CODE,
         }
-    }
-}
-
-/// Steps that missed, by cause.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
-pub struct DeadlineMisses {
-    pub budget_exceeded: u64,
-    pub solver_failure: u64,
-    pub infeasible: u64,
-    pub verification_failed: u64,
-    /// Steps answered without any gain (u = u_d).
-    pub no_gain: u64,
-}
-
-/// The deadline monitor: classifies every step and keeps the streaks.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
-pub struct DeadlineMonitor {
-    pub misses: DeadlineMisses,
-    pub longest_miss_streak: u64,
-    current_streak: u64,
-    pub worst_solve_us: f64,
-    pub worst_solve_step: u64,
-    /// Solves that returned a solution but took longer than the budget.
-    pub solved_over_budget: u64,
-}
-
-impl DeadlineMonitor {
-    pub fn observe(&mut self, step: u64, out: &ControlOutput, budget: Option<Duration>) {
-        let missed = out.status != SolveStatus::Solved;
-        match out.status {
-            SolveStatus::Solved => {}
-            SolveStatus::BudgetExceeded => self.misses.budget_exceeded += 1,
-            SolveStatus::SolverFailure => self.misses.solver_failure += 1,
-            SolveStatus::Infeasible => self.misses.infeasible += 1,
-            SolveStatus::VerificationFailed => self.misses.verification_failed += 1,
-        }
-        if out.gain_source == GainSource::None {
-            self.misses.no_gain += 1;
-        }
-        if missed {
-            self.current_streak += 1;
-            self.longest_miss_streak = self.longest_miss_streak.max(self.current_streak);
-        } else {
-            self.current_streak = 0;
-        }
-        if let Some(b) = budget {
-            if !missed && out.solve_time > b {
-                self.solved_over_budget += 1;
-            }
-        }
-        let us = out.solve_time.as_secs_f64() * 1e6;
-        if us > self.worst_solve_us {
-            self.worst_solve_us = us;
-            self.worst_solve_step = step;
-        }
-    }
-}
-
-/// The verdict word of the contract for a step's output.
-pub fn verdict_of(out: &ControlOutput) -> u32 {
-    let cause = match (out.gain_source, out.status) {
-        (GainSource::None, _) => verdict::NO_GAIN,
-        (_, SolveStatus::Solved) => verdict::ON_TIME,
-        (_, SolveStatus::BudgetExceeded) => verdict::BUDGET_EXCEEDED,
-        (_, SolveStatus::SolverFailure) => verdict::SOLVER_FAILURE,
-        (_, SolveStatus::Infeasible) => verdict::INFEASIBLE,
-        (_, SolveStatus::VerificationFailed) => verdict::VERIFICATION_FAILED,
-    };
-    if out.gain_source == GainSource::Fallback {
-        cause | verdict::FALLBACK
-    } else {
-        cause
     }
 }
 
@@ -621,7 +549,7 @@ impl<'a> Session<'a> {
                 None,
             )
         });
-        let tracking = tracking.map(|t| crate::records::TrackingSummary { assurance: Some(self.assurance.summary()), ..t });
+        let tracking = tracking.map(|t| controller::records::TrackingSummary { assurance: Some(self.assurance.summary()), ..t });
         RunSummary {
             end,
             mode: self.mode,
@@ -684,29 +612,6 @@ impl<'a> Session<'a> {
         }
         Ok(())
     }
-}
-
-/// Builds the law before any plant connects, seeding its gain if asked (`controller replay`
-/// builds it the same way). Returns the law and whether the start-up solve gave a gain (None:
-/// not attempted).
-pub(crate) fn build_law(config: &Config, choice: &LawChoice, seed: bool) -> Result<(Box<dyn ControlLaw>, Option<bool>), RunError> {
-    let mut law = choice.make(config, None).map_err(RunError::Law)?;
-    let mut seeded = None;
-    if seed && choice.law == crate::offline::LawKind::Online {
-        let z0 = config.simulation.initial_state();
-        let start = std::time::Instant::now();
-        let spec = crate::law::model_spec(config, choice.formulation, choice.vertices);
-        let gain = crate::law::initial_gain(config, &spec, make_solver(choice.solver).as_mut(), 0.0, &z0);
-        seeded = Some(gain.is_some());
-        match gain {
-            Some(f) => {
-                law.set_initial_gain(f);
-                eprintln!("controller: initial gain solved for the configured z(0) in {:.1} ms", start.elapsed().as_secs_f64() * 1e3);
-            }
-            None => eprintln!("controller: no initial gain for the configured z(0) (problem not solved); steps fall back to u = u_d until one is"),
-        }
-    }
-    Ok((law, seeded))
 }
 
 /// Why `controller run` failed; [`RunError::exit_code`] is the one mapping to exit codes.
@@ -802,7 +707,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
         .and_then(|c| c.with_root(opts.iceoryx2_root.as_deref()))
         .map_err(RunError::Endpoint)?
         .with_wait(opts.wait);
-    let (law, seeded) = build_law(config, &opts.law, opts.seed)?;
+    let (law, seeded) = build_law(config, &opts.law, opts.seed).map_err(RunError::Law)?;
     // The role first, then the output directory, then its files: a refused second controller
     // (same prefix, or same --out) leaves every byte of the live run as it was.
     let mut endpoint = ControllerEndpoint::new(&ipc).map_err(RunError::Endpoint)?;

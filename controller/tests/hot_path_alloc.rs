@@ -7,7 +7,7 @@ use std::time::Duration;
 use controller::law::{model_spec, ControlLaw, RhcController};
 use controller::offline::{make_solver, SolverKind};
 use controller::records::{write_row, StepRecord, TrackingAccumulator};
-use controller::run::DeadlineMonitor;
+use controller::deadline::DeadlineMonitor;
 use runtime::alloc_count::{count_allocations, CountingAllocator};
 use shared::config::{Config, Formulation, VertexSet};
 use shared::contract::{new_run_id, StateSample, TorqueSample};

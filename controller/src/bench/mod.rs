@@ -26,11 +26,11 @@ use shared::timing::{LatencyRecorder, LatencyStats};
 
 use lmi::formulation::{empty_problem, fill_problem};
 use lmi::ipm::{IpmSettings, IpmSolver};
-use crate::law::{model_spec, ControlLaw, RhcController};
+use controller::law::{model_spec, ControlLaw, RhcController};
 use lmi::problem::{verify, LmiSolution, ProblemData};
-use crate::offline::{make_solver, simulate_case, SolverKind};
-use crate::records::{write_row, Percentiles, StepRecord};
-use crate::run::DeadlineMonitor;
+use controller::offline::{make_solver, simulate_case, SolverKind};
+use controller::records::{write_row, Percentiles, StepRecord};
+use controller::deadline::DeadlineMonitor;
 
 mod transport;
 pub use transport::{echo_peer, uds_echo_peer};
@@ -448,7 +448,7 @@ fn allocs_per_call(warmup: usize, n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// The monitor's inputs along the closed-loop states: the ipm law's outputs and certificates.
-fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64, crate::assurance::Observation)> {
+fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64, controller::assurance::Observation)> {
     let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
     let mut law = RhcController::new(config, spec, make_solver(SolverKind::Ipm), None);
     states
@@ -457,7 +457,7 @@ fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64,
         .map(|(k, (t, z))| {
             let out = law.update(*t, z);
             let z_d = law.reference_at(*t).z;
-            (*t, crate::assurance::observation(Formulation::ReferenceFrame, k as u64, z, &z_d, &out, ControlLaw::certificate(&law), true))
+            (*t, controller::assurance::observation(Formulation::ReferenceFrame, k as u64, z, &z_d, &out, ControlLaw::certificate(&law), true))
         })
         .collect()
 }
@@ -489,8 +489,8 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
             a.online_law_ipm = v;
         }
     }
-    if let Ok(table) = crate::table::EllipsoidTable::build_for_config(config, &spec) {
-        let mut law = crate::table::TableController::new(config, spec, table, true).map_err(|e| e.to_string())?;
+    if let Ok(table) = controller::table::EllipsoidTable::build_for_config(config, &spec) {
+        let mut law = controller::table::TableController::new(config, spec, table, true).map_err(|e| e.to_string())?;
         a.offline_law = allocs_per_call(10, 1000, || {
             let (t, z) = next_state();
             std::hint::black_box(ControlLaw::update(&mut law, t, &z));
@@ -506,12 +506,12 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
         monitor.observe(step, &output, Some(Duration::from_millis(90)));
     });
     let observations = assurance_observations(config, states);
-    let mut assurance = crate::assurance::AssuranceMonitor::new(config);
+    let mut assurance = controller::assurance::AssuranceMonitor::new(config);
     let mut i = 0usize;
     a.assurance_monitor = allocs_per_call(10, 1000, || {
         i += 1;
         let (t, o) = &observations[i % observations.len()];
-        std::hint::black_box(assurance.observe(*t, &crate::assurance::Observation { seq: i as u64, ..*o }));
+        std::hint::black_box(assurance.observe(*t, &controller::assurance::Observation { seq: i as u64, ..*o }));
     });
     let mut rec = LatencyRecorder::new(2000);
     a.timing_recorder = allocs_per_call(10, 1000, || rec.record_ns(12_345));
@@ -624,8 +624,8 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
     let ipm_kernels_ns = if with_ipm { ipm_kernel_figures() } else { Vec::new() };
     say(format_args!("offline-table step on the same states"));
     let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
-    let offline_step_us = crate::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
-        let mut law = crate::table::TableController::new(config, spec, table, true).ok()?;
+    let offline_step_us = controller::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
+        let mut law = controller::table::TableController::new(config, spec, table, true).ok()?;
         let mut rec = LatencyRecorder::new(0);
         for _ in 0..5 {
             for (t, z) in &states {
@@ -638,11 +638,11 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
     });
     say(format_args!("assurance monitor step on the same states"));
     let observations = assurance_observations(config, &states);
-    let mut assurance = crate::assurance::AssuranceMonitor::new(config);
+    let mut assurance = controller::assurance::AssuranceMonitor::new(config);
     let mut rec = LatencyRecorder::new(0);
     for round in 0..20u64 {
         for (k, (t, o)) in observations.iter().enumerate() {
-            let obs = crate::assurance::Observation { seq: round * observations.len() as u64 + k as u64, ..*o };
+            let obs = controller::assurance::Observation { seq: round * observations.len() as u64 + k as u64, ..*o };
             let start = Instant::now();
             std::hint::black_box(assurance.observe(*t, &obs));
             rec.record_ns(start.elapsed().as_nanos() as u64);
