@@ -540,7 +540,7 @@ pub const CSV_COLUMNS: &str = "decrease_margin,relative_margin,ellipsoid,beta_ha
 /// values the step does not have.
 pub fn write_columns(w: &mut impl std::io::Write, s: &AssuranceStep) -> std::io::Result<()> {
     let opt = |w: &mut dyn std::io::Write, v: Option<f64>| match v {
-        Some(x) if x.is_finite() => write!(w, ",{x}"),
+        Some(x) if x.is_finite() => write!(w, ",{}", shared::records::Float(x)),
         _ => write!(w, ","),
     };
     opt(w, s.decrease_margin)?;

@@ -9,6 +9,7 @@ use std::io::{self, Write};
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use shared::model::{Input, State};
+use shared::records::Float;
 
 use crate::assurance::AssuranceStep;
 use crate::law::{ControlOutput, GainSource};
@@ -38,20 +39,19 @@ impl StepRecord {
     }
 }
 
-/// Writes one CSV row (no allocation beyond the writer's buffer). Values are in the one float
-/// format of every CSV (see `shared::records`): the shortest decimal that reads back
-/// to the same bits; `t` is on its grid, in s with 6 decimals.
+/// Writes one CSV row (no allocation beyond the writer's buffer). Values are written by
+/// [`Float`], the one number format of every CSV; `t` is on its grid, in s with 6 decimals.
 pub fn write_row(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     let o = &r.output;
     let (z, zd, e) = (&r.z, &r.z_d, &o.e_world);
     write!(w, "{:.6},", r.t)?;
-    for v in z.iter().chain(zd.iter()).chain(e.iter()) {
-        write!(w, "{v},")?;
+    for &v in z.iter().chain(zd.iter()).chain(e.iter()) {
+        write!(w, "{},", Float(v))?;
     }
-    write!(w, "{},{},{},{},", o.u_e[0], o.u_e[1], o.u[0], o.u[1])?;
+    write!(w, "{},{},{},{},", Float(o.u_e[0]), Float(o.u_e[1]), Float(o.u[0]), Float(o.u[1]))?;
     // Empty when the step has no solution; written without a temporary String.
     match o.gamma {
-        Some(g) if g.is_finite() => write!(w, "{g},")?,
+        Some(g) if g.is_finite() => write!(w, "{},", Float(g))?,
         _ => write!(w, ",")?,
     }
     write!(

@@ -247,7 +247,7 @@ impl<'a> Session<'a> {
             opts,
             out,
             csv,
-            // 36 numbers of up to ~27 characters (shortest form of a small value) and the rest:
+            // 36 numbers of at most 24 characters (`shared::records::Float`) and the rest:
             // room enough that the row never reallocates
             line: Vec::with_capacity(4096),
             checkpoints,

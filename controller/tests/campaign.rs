@@ -67,7 +67,7 @@ fn every_row_is_what_offline_gives_for_that_case() {
         let s = &summary["cases"][0];
         let same = |col: &str, v: &serde_json::Value| {
             let ours = cell(&csv, row, col);
-            let theirs = if v.is_null() { String::new() } else { v.as_f64().unwrap().to_string() };
+            let theirs = if v.is_null() { String::new() } else { shared::records::Float(v.as_f64().unwrap()).to_string() };
             assert_eq!(ours, theirs, "row {row} column {col}: campaign {ours:?} vs offline {theirs:?}");
         };
         same("settle_time_s", &s["settle_time_s"]);

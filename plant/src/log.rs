@@ -187,7 +187,7 @@ impl<W: RowWrite> CsvLog<W> {
         if header {
             w.write_row(format!("{PLANT_CSV_HEADER}\n").as_bytes())?;
         }
-        // 7 numbers of up to ~27 characters (shortest form of a small value) and the rest
+        // 7 numbers of at most 24 characters (`shared::records::Float`) and the rest
         Ok(CsvLog { w, line: Vec::with_capacity(1024) })
     }
 
@@ -205,8 +205,8 @@ fn us(w: &mut impl Write, ns: Option<u64>) -> io::Result<()> {
 
 fn format_row(w: &mut impl Write, r: &StepRow) -> io::Result<()> {
     write!(w, "{},{:.6},", r.seq, r.t)?;
-    for v in r.z.iter().chain(r.u.iter()) {
-        write!(w, "{v},")?;
+    for &v in r.z.iter().chain(r.u.iter()) {
+        write!(w, "{},", shared::records::Float(v))?;
     }
     write!(w, "{},{},", u8::from(r.held), r.torque.name())?;
     us(w, r.round_trip_ns)?;

@@ -2,10 +2,11 @@
 //! rig's tools read: the CSV headers, the settle threshold, and the percentiles every summary
 //! computes the same way.
 //!
-//! **Numbers in every CSV** (`trajectory.csv`, `plant.csv`, `campaign.csv`): a value is Rust's
-//! shortest decimal that reads back to the same bits (`{}`: exact, no exponent; `NaN`, `inf`);
-//! a time is a decimal on its grid: `t` in s with 6 decimals, latencies (`*_us`) in us with 3
-//! (1 ns), stamps (`*_ns`) in integer ns.
+//! **Numbers in every CSV** (`trajectory.csv`, `plant.csv`, `campaign.csv`): a value is
+//! written by [`Float`], the shortest decimal that reads back to the same bits, without an
+//! exponent from 1e-5 to 1e16 and with one outside (so a number is at most 24 characters:
+//! 1e-300 is not 300 zeros); a time is a decimal on its grid: `t` in s with 6 decimals,
+//! latencies (`*_us`) in us with 3 (1 ns), stamps (`*_ns`) in integer ns.
 
 use serde::Serialize;
 
@@ -43,6 +44,24 @@ impl<'a, T: Serialize> Versioned<'a, T> {
 /// A record's file text: `schema_version` first, pretty-printed, ending in a newline.
 pub fn json_text<T: Serialize>(record: &T) -> serde_json::Result<String> {
     serde_json::to_string_pretty(&Versioned::new(record)).map(|t| t + "\n")
+}
+
+/// A CSV value (see the module's text): Rust's shortest round-trip decimal, in exponent form
+/// (`1.5e-7`) when its magnitude is below 1e-5 or from 1e16, plain (`0.046134`, `4`, `-0`)
+/// otherwise; `NaN`, `inf`, `-inf` as Rust writes them. At most 24 characters, formatted
+/// without allocating.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Float(pub f64);
+
+impl std::fmt::Display for Float {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a != 0.0 && a.is_finite() && !(1e-5..1e16).contains(&a) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
 }
 
 /// A run id as every record writes it (CSV cells, JSON strings, messages): `0x` and 16 hex
@@ -100,6 +119,17 @@ mod tests {
         let text = serde_json::to_string(&Versioned::new(&R { outcome: "completed", n: 3 })).unwrap();
         assert_eq!(text, r#"{"schema_version":2,"outcome":"completed","n":3}"#);
         assert_eq!(json_text(&R { outcome: "x", n: 1 }).unwrap(), "{\n  \"schema_version\": 2,\n  \"outcome\": \"x\",\n  \"n\": 1\n}\n");
+    }
+
+    #[test]
+    fn csv_floats_read_back_to_the_same_bits_and_stay_short() {
+        for v in [0.0, -0.0, 4.0, 0.046134022694672, -1.0471975511965979, 1e-5, 9.999999999999999e-6, 1e-300, -5e-324, f64::MIN_POSITIVE, 1e16, 9999999999999998.0, f64::MAX, -f64::MAX, 13.700000000000001] {
+            let text = Float(v).to_string();
+            assert_eq!(text.parse::<f64>().unwrap().to_bits(), v.to_bits(), "{v:e} -> {text}");
+            assert!(text.len() <= 24, "{v:e} -> {text} ({} characters)", text.len());
+        }
+        assert_eq!((Float(4.0).to_string(), Float(1.5e-7).to_string(), Float(2e16).to_string()), ("4".into(), "1.5e-7".into(), "2e16".into()));
+        assert_eq!((Float(f64::NAN).to_string(), Float(f64::NEG_INFINITY).to_string()), ("NaN".into(), "-inf".into()));
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! One run's figures and the campaign's summary: functions of plain data.
 //!
 //! `campaign.csv` holds only what the same seed and options reproduce exactly (numbers in
-//! Rust's shortest round-trip form); the solver times, which vary from run to run of the same
+//! the CSVs' one format, `shared::records::Float`); the solver times, which vary from run to run of the same
 //! campaign, go to `solver_times.csv`.
 
 use serde::Serialize;
@@ -127,40 +127,41 @@ pub fn csv_row(r: &RunResult) -> String {
     let c = &r.case;
     let (m, i) = c.effective_scales();
     let o = &c.initial_offset;
+    use shared::records::Float as F;
     let blank = |v: Option<String>| v.unwrap_or_default();
-    let settle = blank(r.settle_time_s.map(|t| t.to_string()));
+    let settle = blank(r.settle_time_s.map(|t| F(t).to_string()));
     format!(
         "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
         c.run,
-        c.mass_scale,
-        c.inertia_scale,
-        c.wheel_radius_scale,
-        c.half_axle_scale,
-        o[0],
-        o[1],
-        o[2],
-        o[3],
-        o[4],
+        F(c.mass_scale),
+        F(c.inertia_scale),
+        F(c.wheel_radius_scale),
+        F(c.half_axle_scale),
+        F(o[0]),
+        F(o[1]),
+        F(o[2]),
+        F(o[3]),
+        F(o[4]),
         c.input_delay_periods,
-        m,
-        i,
-        r.beta,
-        r.alpha,
+        F(m),
+        F(i),
+        F(r.beta),
+        F(r.alpha),
         u8::from(r.inside_design_polytope),
         u8::from(r.settled),
         settle,
-        r.max_input_norm,
+        F(r.max_input_norm),
         u8::from(r.input_bound_held),
-        r.final_position_error_m,
-        r.max_position_error_m,
-        r.max_position_error_last_5s_m,
+        F(r.final_position_error_m),
+        F(r.max_position_error_m),
+        F(r.max_position_error_last_5s_m),
         r.infeasible_steps,
         r.failed_steps,
         r.fallback_steps,
         r.no_gain_steps,
         r.clamped_steps,
-        blank(r.beta_hat.map(|v| v.to_string())),
-        blank(r.alpha_hat.map(|v| v.to_string())),
+        blank(r.beta_hat.map(|v| F(v).to_string())),
+        blank(r.alpha_hat.map(|v| F(v).to_string())),
         r.assurance_checked_steps,
         r.outside_design_events,
         blank(r.first_detection_step.map(|v| v.to_string()))
