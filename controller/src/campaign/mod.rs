@@ -221,6 +221,8 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
     let meter = report::progress::Meter::new("controller campaign", "runs", cases.len() as u64, display);
     let start = Instant::now();
     let mut results: Vec<RunResult> = Vec::with_capacity(cases.len());
+    // for the status line, counted chunk by chunk
+    let (mut lost, mut raised) = (0, 0);
     // chunks keep rows in run order on disk while every thread stays busy
     let chunk = (plan.threads * 16).max(32);
     for part in cases.chunks(chunk) {
@@ -234,13 +236,12 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
                 .collect::<Result<Vec<_>, _>>()
         })?;
         rows.append(&done)?;
+        lost += done.iter().filter(|r| !r.settled).count();
+        raised += done.iter().filter(|r| r.outside_design_events > 0).count();
         results.extend(done);
-        let lost = results.iter().filter(|r| !r.settled).count();
-        let raised = results.iter().filter(|r| r.outside_design_events > 0).count();
         meter.set(results.len() as u64, || format!("not settled {lost}, outside_design raised {raised}"));
     }
-    let lost = results.iter().filter(|r| !r.settled).count();
-    meter.finish(&format!("not settled {lost}"));
+    meter.finish(&format!("not settled {lost}, outside_design raised {raised}"));
     let wall_s = start.elapsed().as_secs_f64();
     let outcome = aggregate::outcome(&results);
     let of = |f: fn(&RunResult) -> f64| Percentiles::of(&results.iter().map(f).collect::<Vec<_>>());
