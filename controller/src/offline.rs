@@ -226,10 +226,9 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
 
 pub fn write_summary(out: &Path, cases: &[TrackingSummary]) -> Result<(), String> {
     let path = out.join("summary.json");
-    let tmp = out.join("summary.json.tmp");
     let text = shared::records::json_text(&OfflineSummary { cases }).map_err(|e| e.to_string())?;
-    // Write then rename: a reader never sees a half-written summary.
-    fs::write(&tmp, text).and_then(|_| fs::rename(&tmp, &path)).map_err(|e| format!("{}: {e}", path.display()))
+    // a reader never sees a half-written summary, and a failed write leaves no temporary
+    runtime::files::write_atomic(&path, &text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// The paper's Fig. 2-4 (u_e1, u_e2, x-y paths) plus the position error, all cases per figure.
