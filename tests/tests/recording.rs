@@ -251,8 +251,12 @@ fn a_recorder_killed_mid_run_leaves_a_readable_file_and_the_loop_undisturbed() {
     let prefix = unique_prefix("reckill");
     let file = dir.join("cut.mcap");
     let recorder = start_recorder(&dir, &prefix, &["--out", file.to_str().unwrap(), "--flush-ms", "20"]);
-    // 600 lockstep steps (about a second with the IPM): the kill at 60 lands mid-run
-    let rehearsal = Proc::spawn("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--duration", "60"]));
+    // clarabel (about 90 ms a step here), not the IPM: the 60 periods before the kill then
+    // take seconds, so many 20 ms chunks have closed by design (with the IPM's 1 ms steps
+    // they took 0.1 s and the count of closed chunks was luck)
+    let mut c = command("rehearse");
+    c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run"));
+    let rehearsal = Proc::spawn("rehearse", c);
     // kill it once the loop is well under way (the plant has logged 60 periods)
     let plant_csv = dir.join("run/plant/plant.csv");
     let start = Instant::now();
@@ -274,7 +278,7 @@ fn a_recorder_killed_mid_run_leaves_a_readable_file_and_the_loop_undisturbed() {
         assert_eq!(s["fields"]["seq"], k as u64, "the states read back are the run's first ones, in order");
     }
     // and the project's own reader replays what is there
-    let (o, r) = replay(&file, &["--config", dir.join("run/config.toml").to_str().unwrap(), "--solver", "ipm"], &dir.join("r.json"));
+    let (o, r) = replay(&file, &["--config", dir.join("run/config.toml").to_str().unwrap(), "--solver", "clarabel"], &dir.join("r.json"));
     expect_success("replay of a cut file", &o);
     assert!(r["truncated"].is_string() && r["compared"].as_u64() > Some(0), "{r}");
     assert_eq!(r["differing"], 0);
