@@ -18,6 +18,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use recorder::format::{state_json, torque_json};
+use recorder::rhythm::Rhythm;
 use recorder::{RecordingFile, RecordingSpec, WriteError};
 use runtime::ipc::{IpcConfig, IpcError, Observed, ObserverEndpoint};
 use runtime::signals;
@@ -61,11 +62,19 @@ struct Cli {
     /// Close a chunk and flush the file at least this often, ms: what a SIGKILL can lose.
     #[arg(long, default_value_t = 100)]
     flush_ms: u64,
-    /// Do not listen to the loop's doorbells: look for samples every N ms instead, so the
-    /// loop's publishes wake nothing of ours. A stream faster than 4 samples per N ms then
-    /// loses samples (sequence gaps), and log_time is up to N ms late.
-    #[arg(long, value_name = "N")]
-    poll_ms: Option<u64>,
+    /// Look for samples every N ms while the loop's rhythm is unknown (before the loop, after
+    /// a restart, a loop faster than 2 kHz); once it is known, in the middle of a period, where
+    /// the loop is idle (every period, or every 2nd or 3rd of a loop faster than 3 ms). The loop's publishes then ring no socket of ours and wake nothing
+    /// of the recorder (docs/recording.md, measured). log_time is up to one period (or N ms)
+    /// after the arrival; a stream faster than 4 samples per N ms loses samples (sequence gaps).
+    #[arg(long, value_name = "N", default_value_t = 1, conflicts_with = "listen")]
+    poll_ms: u64,
+    /// Wake on the loop's doorbells instead of polling: log_time is the arrival time and no
+    /// stream is too fast, but every publish of the loop rings one more socket and wakes the
+    /// recorder at the moment the loop's peer wakes (on 2 cores the loop's round-trip p99 about
+    /// 2-3x, docs/recording.md).
+    #[arg(long)]
+    listen: bool,
     /// Create this file once subscribed (launchers wait for it before starting the loop).
     #[arg(long)]
     ready_file: Option<PathBuf>,
@@ -164,15 +173,14 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         .map_err(|e| Fail::BadInput(format!("--prefix/--iceoryx2-root: {e}")))?;
     let meta = metadata(cli, config.as_ref())?;
     signals::install();
-    if let Some(n) = cli.poll_ms.filter(|n| !(1..=1000).contains(n)) {
-        return Err(Fail::BadInput(format!("--poll-ms: {n} must be in [1, 1000]")));
+    if !(1..=1000).contains(&cli.poll_ms) {
+        return Err(Fail::BadInput(format!("--poll-ms: {} must be in [1, 1000]", cli.poll_ms)));
     }
-    let mut endpoint = match cli.poll_ms {
-        Some(_) => ObserverEndpoint::polling(&ipc),
-        None => ObserverEndpoint::new(&ipc),
+    let mut endpoint = match cli.listen {
+        true => ObserverEndpoint::new(&ipc),
+        false => ObserverEndpoint::polling(&ipc),
     }
     .map_err(Fail::Ipc)?;
-    let wait = Duration::from_millis(cli.poll_ms.unwrap_or(50));
     let names = endpoint.names().clone();
     let file = match &cli.out {
         Some(path) => {
@@ -181,16 +189,21 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         }
         None => None,
     };
-    if let Some(ready) = &cli.ready_file {
-        std::fs::write(ready, "ready\n").map_err(|e| Fail::BadInput(format!("--ready-file {}: {e}", ready.display())))?;
-    }
     eprintln!("recorder: observing prefix {:?}{}", cli.prefix, cli.out.as_ref().map_or(String::new(), |p| format!(", recording to {}", p.display())));
     let outputs = Outputs::new(file, cli.echo, cli.hz, names);
     let (tx, rx) = mpsc::channel::<(Observed, u64)>();
     let low = cli.priority == Priority::Low;
     let writer = std::thread::Builder::new().name("recorder-writer".into()).spawn(move || outputs.run(rx, low)).map_err(|e| Fail::BadInput(format!("starting the writer thread: {e}")))?;
+    // once subscribed and the writer runs: a launcher that waits for it starts the loop on a
+    // recorder that has finished starting
+    if let Some(ready) = &cli.ready_file {
+        std::fs::write(ready, "ready\n").map_err(|e| Fail::BadInput(format!("--ready-file {}: {e}", ready.display())))?;
+    }
     let until = cli.duration_s.map(|d| mono_now_ns().saturating_add((d * 1e9) as u64));
     let mut finals = FinalWatch::default();
+    let mut rhythm = Rhythm::default();
+    // plant runs whose rhythm was caught (logged once each)
+    let mut locked_runs: Vec<u64> = Vec::new();
     // this thread only copies samples out of shared memory and stamps them (a few us per
     // wake-up); encoding and writing happen on the writer thread, at low priority
     let end = loop {
@@ -200,8 +213,21 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         if writer.is_finished() {
             break End::Done; // it failed: its error is reported below
         }
+        // listening: the timeout only bounds how late a signal or the end is seen; polling:
+        // the loop's idle half-period once its rhythm is known (recorder::rhythm)
+        let wait = match cli.listen {
+            true => Duration::from_millis(50),
+            false => Duration::from_nanos(rhythm.sleep_ns(mono_now_ns(), cli.poll_ms * 1_000_000)),
+        };
         let mut sink = |o: Observed, recv_ns: u64| {
             finals.observe(&o);
+            if let Observed::State(s) = &o {
+                rhythm.observe_state(s.plant_run_id, s.seq, s.send_mono_ns);
+                if let (Some(p), false, false) = (rhythm.period_ns(), cli.listen, locked_runs.contains(&s.plant_run_id)) {
+                    locked_runs.push(s.plant_run_id);
+                    eprintln!("recorder: plant run {}: period {:.3} ms, looking in the middle of every {}. period", shared::records::RunIdHex(s.plant_run_id), p as f64 / 1e6, recorder::rhythm::stride_of(p));
+                }
+            }
             let _ = tx.send((o, recv_ns));
         };
         match endpoint.wait(wait, &mut sink) {
@@ -222,6 +248,9 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         Err(_) => Err(Fail::BadInput("the writer thread panicked".into())),
     }
 }
+
+/// How often the writer thread takes what the receiving thread has handed over.
+const WRITER_TICK: Duration = Duration::from_millis(10);
 
 /// The writer thread's side: the file, the echo and the rates.
 struct Outputs {
@@ -248,11 +277,20 @@ impl Outputs {
                 eprintln!("recorder: warning: {e}; the writer runs at normal priority");
             }
         }
-        loop {
-            match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok((o, recv_ns)) => self.sample(&o, recv_ns)?,
-                Err(mpsc::RecvTimeoutError::Timeout) => {}
-                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        // on a tick, not woken per sample: the receiving thread's sends then never wake a
+        // thread, and this one runs WRITER_TICK apart instead of between the loop's samples
+        let mut open = true;
+        while open {
+            std::thread::sleep(WRITER_TICK);
+            loop {
+                match rx.try_recv() {
+                    Ok((o, recv_ns)) => self.sample(&o, recv_ns)?,
+                    Err(mpsc::TryRecvError::Empty) => break,
+                    Err(mpsc::TryRecvError::Disconnected) => {
+                        open = false;
+                        break;
+                    }
+                }
             }
             self.tick(mono_now_ns())?;
         }

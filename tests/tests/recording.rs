@@ -302,6 +302,10 @@ fn recording_a_realtime_run_with_a_tap_leaves_late_torques_at_zero() {
     let summary = read_json(&dir.join("run/summary.json"));
     assert_eq!(summary["late_torques"], 0, "{summary}");
     assert_eq!(summary["recording"]["exit"], 0);
+    // the recorder caught the loop's 100 ms rhythm and looked in the middle of its periods
+    let log = std::fs::read_to_string(dir.join("run/recorder/stderr.log")).expect("recorder log");
+    let caught: Vec<f64> = log.lines().filter(|l| l.contains("looking in the middle of every 1. period")).filter_map(|l| l.split("period ").nth(1)?.split(' ').next()?.parse().ok()).collect();
+    assert!(caught.len() == 1 && (caught[0] - 100.0).abs() < 5.0, "{log}");
     let published = summary["plant_published"].as_u64().expect("plant_published");
 
     let rec = read_back(&file);

@@ -6,9 +6,11 @@
 //! - `allocations_per_step`: calls of the global allocator per step of each hot-path piece,
 //!   after warm-up (the binary's global allocator counts per thread);
 //! - `round_trip_us`: plant-side round trip to a zero-work controller process over iceoryx2
-//!   (spin and blocking waits), the same with the `recorder` attached (`recorder_p99_ratio`,
-//!   docs/recording.md) and, in the same run, over a Unix-domain socket of the same payload
-//!   sizes (spin and blocking) as the baseline;
+//!   (spin and blocking waits), the same with the `recorder` attached, polling (its default)
+//!   and `--listen`, and without it again (the noise floor), alternated ten times
+//!   (`recorder_p99_ratio`, docs/recording.md), and in
+//!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking) as
+//!   the baseline;
 //! - with the IPM among the solvers: `ipm_warm_cold` (the raw solve, cold against warm
 //!   starts, on the same states), `ipm_phases_us` (where a solve's time goes, phase by phase,
 //!   and the caller's verification) and `ipm_kernels_ns` (its dense kernels one by one).
@@ -219,7 +221,8 @@ pub struct BenchReport {
     pub assurance_step_us: LatencyStats,
     pub allocations_per_step: Allocations,
     pub round_trip_us: Vec<RoundTrip>,
-    /// Per wait mode: round-trip p99 with the recorder attached / p99 without, same run.
+    /// Per wait mode and recorder mode: round-trip p99 with the recorder attached / p99
+    /// without, pooled over rounds that alternate in the same run.
     pub recorder_p99_ratio: Vec<(&'static str, f64)>,
     pub ipm_warm_cold: Vec<IpmStartFigures>,
     pub ipm_phases_us: Vec<IpmPhaseFigures>,
@@ -656,11 +659,11 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
     let mut recorder_p99_ratio = Vec::new();
     if !opts.skip_round_trip {
         for wait in ["spin", "block"] {
-            say(format_args!("round trip iceoryx2 ({wait}, back to back), {} samples, without and with the recorder", opts.round_trips));
+            say(format_args!("round trip iceoryx2 ({wait}, back to back), {} samples, without and with the recorder, alternated", opts.round_trips));
             recorder_pair(&opts.exe, &format!("{prefix}{wait}"), wait, opts.round_trips, false, &mut round_trips, &mut recorder_p99_ratio)?;
             if wait == "block" {
                 // as a 1 kHz loop: the recorder's work then fits between samples
-                say(format_args!("round trip iceoryx2 ({wait}, paced at 1 kHz), {} samples, without and with the recorder", opts.round_trips.min(3000)));
+                say(format_args!("round trip iceoryx2 ({wait}, paced at 1 kHz), {} samples, without and with the recorder, alternated", opts.round_trips.min(3000)));
                 recorder_pair(&opts.exe, &format!("{prefix}{wait}k"), wait, opts.round_trips.min(3000), true, &mut round_trips, &mut recorder_p99_ratio)?;
             }
             say(format_args!("round trip unix socket ({wait}), {} samples", opts.round_trips));
@@ -762,8 +765,15 @@ pub fn table_text(r: &BenchReport) -> String {
                 t.transport, t.wait, t.payload_bytes.0, t.payload_bytes.1, t.n, t.min, t.p50, t.p99, t.p999, t.max
             );
         }
-        for (wait, ratio) in &r.recorder_p99_ratio {
-            let _ = writeln!(s, "  recorder attached ({wait}): p99 x{ratio:.2} of the bare loop's (bound 1.1)");
+        for (key, ratio) in &r.recorder_p99_ratio {
+            match key.strip_suffix(", none") {
+                Some(wait) => {
+                    let _ = writeln!(s, "  no recorder again ({wait}): p99 x{ratio:.2} of the first bare loop's (the noise floor)");
+                }
+                None => {
+                    let _ = writeln!(s, "  recorder attached ({key}): p99 x{ratio:.2} of the bare loop's (bound 1.1)");
+                }
+            }
         }
     }
     s

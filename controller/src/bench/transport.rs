@@ -65,52 +65,99 @@ fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(Ch
     Ok(Some((child, file)))
 }
 
-/// The iceoryx2 round trip without, then with the recorder attached (listening, then
-/// `--poll-ms 1`), in the same run: the rows and the p99 ratios; `paced`: one round trip per millisecond (a 1 kHz loop) instead of
-/// back to back. Without a recorder binary only the bare row.
+/// How many times the configurations (no recorder, the default recorder, `--listen`, no
+/// recorder again) alternate in one measurement: each gets 1/ROUNDS of the samples in every
+/// round, so a machine whose load drifts during the bench weighs on all of them alike.
+const ROUNDS: usize = 10;
+
+/// The iceoryx2 round trip without a recorder, with the default (polling) recorder, with
+/// `recorder --listen` and without a recorder again, alternated [`ROUNDS`] times in the same
+/// run; each row pools its rounds, each ratio is a pooled p99 over the bare loop's. The second
+/// bare loop is the noise floor: how far two identical configurations land apart in the same
+/// run (ratio key `... none`). `paced`: one round trip per millisecond (a 1 kHz loop) instead
+/// of back to back. Without a recorder binary only the bare row.
 pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usize, paced: bool, rows: &mut Vec<RoundTrip>, ratios: &mut Vec<(&'static str, f64)>) -> Result<(), String> {
-    let bare = iceoryx_round_trip(exe, prefix, wait, n, Attached::None, paced)?.expect("no recorder asked for");
-    let _ = IpcConfig::new(prefix).map(|c| c.remove_leftovers());
+    let kinds = [Attached::None, Attached::Polling, Attached::Listening, Attached::None];
+    let mut pooled: Vec<LatencyRecorder> = kinds.iter().map(|_| LatencyRecorder::new(0)).collect();
+    let per_round = n.div_ceil(ROUNDS);
+    let mut have_recorder = true;
+    for round in 0..ROUNDS {
+        for (k, attached) in kinds.iter().enumerate() {
+            if *attached != Attached::None && !have_recorder {
+                continue;
+            }
+            let p = format!("{prefix}{round}x{k}");
+            let ran = iceoryx_round_trip(exe, &p, wait, per_round, *attached, paced, &mut pooled[k]);
+            let _ = IpcConfig::new(&p).map(|c| c.remove_leftovers());
+            if !ran? {
+                have_recorder = false;
+            }
+        }
+    }
+    let bare = stats_row(transport_name(Attached::None, paced), wait, (STATE_BYTES, TORQUE_BYTES), &pooled[0]);
     rows.push(bare.clone());
-    for (attached, tag) in [(Attached::Listening, "r"), (Attached::Polling, "p")] {
-        let with = iceoryx_round_trip(exe, &format!("{prefix}{tag}"), wait, n, attached, paced)?;
-        let _ = IpcConfig::new(&format!("{prefix}{tag}")).map(|c| c.remove_leftovers());
-        let Some(with) = with else {
-            eprintln!("bench: no recorder binary next to {}; the recorder rows are left out", exe.display());
-            return Ok(());
-        };
-        let key = match (wait, paced, attached) {
-            ("spin", false, Attached::Listening) => "spin",
-            ("spin", false, _) => "spin, --poll-ms 1",
-            ("spin", true, Attached::Listening) => "spin, 1 kHz",
-            ("spin", true, _) => "spin, 1 kHz, --poll-ms 1",
-            (_, false, Attached::Listening) => "block",
-            (_, false, _) => "block, --poll-ms 1",
-            (_, true, Attached::Listening) => "block, 1 kHz",
-            (_, true, _) => "block, 1 kHz, --poll-ms 1",
-        };
-        ratios.push((key, with.p99 / bare.p99));
+    let floor = pooled[3].stats().p99 / bare.p99;
+    if !have_recorder {
+        eprintln!("bench: no recorder binary next to {}; the recorder rows are left out", exe.display());
+        ratios.push((ratio_key(wait, paced, Attached::None), floor));
+        return Ok(());
+    }
+    for k in [1, 2] {
+        let with = stats_row(transport_name(kinds[k], paced), wait, (STATE_BYTES, TORQUE_BYTES), &pooled[k]);
+        ratios.push((ratio_key(wait, paced, kinds[k]), with.p99 / bare.p99));
         rows.push(with);
     }
+    ratios.push((ratio_key(wait, paced, Attached::None), floor));
     Ok(())
+}
+
+/// The `recorder_p99_ratio` key: the wait mode, the pace, the recorder (none: the noise floor).
+fn ratio_key(wait: &str, paced: bool, attached: Attached) -> &'static str {
+    match (wait == "spin", paced, attached) {
+        (true, false, Attached::Polling) => "spin",
+        (true, false, Attached::Listening) => "spin, --listen",
+        (true, false, Attached::None) => "spin, none",
+        (true, true, Attached::Polling) => "spin, 1 kHz",
+        (true, true, Attached::Listening) => "spin, 1 kHz, --listen",
+        (true, true, Attached::None) => "spin, 1 kHz, none",
+        (false, false, Attached::Polling) => "block",
+        (false, false, Attached::Listening) => "block, --listen",
+        (false, false, Attached::None) => "block, none",
+        (false, true, Attached::Polling) => "block, 1 kHz",
+        (false, true, Attached::Listening) => "block, 1 kHz, --listen",
+        (false, true, Attached::None) => "block, 1 kHz, none",
+    }
+}
+
+fn transport_name(attached: Attached, paced: bool) -> &'static str {
+    match (attached, paced) {
+        (Attached::None, false) => "iceoryx2",
+        (Attached::Polling, false) => "iceoryx2+rec",
+        (Attached::Listening, false) => "iox2+rec lstn",
+        (Attached::None, true) => "iox2 1kHz",
+        (Attached::Polling, true) => "iox2+rec 1kHz",
+        (Attached::Listening, true) => "iox2+lstn 1kHz",
+    }
 }
 
 /// Which recorder a round trip runs with.
 #[derive(Clone, Copy, PartialEq)]
 pub(super) enum Attached {
     None,
-    /// Woken by the loop's doorbells (the default recorder).
-    Listening,
-    /// `--poll-ms 1`: no doorbell of ours, samples taken every millisecond.
+    /// The default recorder: no doorbell of ours, samples taken every millisecond.
     Polling,
+    /// `--listen`: woken by the loop's doorbells.
+    Listening,
 }
 
-pub(super) fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, attached: Attached, paced: bool) -> Result<Option<RoundTrip>, String> {
-    let extra: &[&str] = if attached == Attached::Polling { &["--poll-ms", "1"] } else { &[] };
+/// One run of `n` round trips (after a warm-up) into `rec`; false (nothing run) when a
+/// recorder is asked for and its binary is not next to `exe`.
+fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, attached: Attached, paced: bool, rec: &mut LatencyRecorder) -> Result<bool, String> {
+    let extra: &[&str] = if attached == Attached::Listening { &["--listen"] } else { &[] };
     let recorder = match attached != Attached::None {
         true => match start_recorder(exe, prefix, extra)? {
             Some(r) => Some(r),
-            None => return Ok(None),
+            None => return Ok(false),
         },
         false => None,
     };
@@ -128,8 +175,7 @@ pub(super) fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n
         return Err("echo peer did not appear within 10 s".into());
     }
     let run = new_run_id();
-    let mut rec = LatencyRecorder::new(0);
-    let warmup = 200;
+    let warmup = 50;
     let start = Instant::now();
     for seq in 0..(n + warmup) as u64 {
         if paced {
@@ -160,15 +206,7 @@ pub(super) fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n
         let _ = child.0.wait();
         let _ = std::fs::remove_file(file);
     }
-    let transport = match (attached, paced) {
-        (Attached::None, false) => "iceoryx2",
-        (Attached::Listening, false) => "iceoryx2+rec",
-        (Attached::Polling, false) => "iox2+rec poll",
-        (Attached::None, true) => "iox2 1kHz",
-        (Attached::Listening, true) => "iox2+rec 1kHz",
-        (Attached::Polling, true) => "iox2+poll 1kHz",
-    };
-    Ok(Some(stats_row(transport, wait, (STATE_BYTES, TORQUE_BYTES), &rec)))
+    Ok(true)
 }
 
 /// Zero-work controller for the round-trip figure: answers every state at once.
@@ -205,7 +243,7 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     let out = [0u8; STATE_BYTES];
     let mut back = [0u8; TORQUE_BYTES];
     let mut rec = LatencyRecorder::new(0);
-    let warmup = 200;
+    let warmup = 50;
     for i in 0..(n + warmup) {
         let sent = mono_now_ns();
         write_all_spin(&mut stream, &out)?;

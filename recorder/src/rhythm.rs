@@ -1,0 +1,183 @@
+//! When a polling recorder looks for samples next: in the middle of the loop's period, where
+//! the loop is idle, once its rhythm is known; every `--poll-ms` otherwise.
+//!
+//! A paced loop publishes a state at the start of each period and its answer shortly after,
+//! then sleeps. A recorder that wakes at its own pace lands, now and then, on the loop's busy
+//! moment and (on 2 cores) delays it; one that wakes half a period after the newest state
+//! finds both samples there and the loop asleep; a fast loop is looked at only every second
+//! or third period, since each wake-up costs the machine (about 17 us of CPU on the
+//! development VM). The rhythm is the interval between two
+//! consecutive states of one plant run; it is trusted once two intervals in a row agree
+//! within a quarter, and forgotten when a run changes or the intervals stop agreeing.
+//! Waking once per period loses nothing (the subscriber buffer holds 4 samples per stream); a
+//! loop that speeds up more than fourfold from one period to the next can lose samples until
+//! the new rhythm is caught (the sequence numbers show it).
+
+/// Shortest period waited on: a faster loop has no idle half worth aiming at, and is polled
+/// every `--poll-ms`.
+pub const MIN_LOCKED_PERIOD_NS: u64 = 500_000;
+
+/// Longest sleep, however slow the loop: bounds how late a signal or a new run is seen.
+pub const MAX_SLEEP_NS: u64 = 100_000_000;
+
+/// A fast loop is looked at every `stride` periods, as many as fit in this span...
+pub const STRIDE_SPAN_NS: u64 = 3_000_000;
+
+/// ...but at most this many, so that a look that comes a period late still finds the buffer
+/// (4 samples per stream) not full.
+pub const MAX_STRIDE: u64 = 3;
+
+/// The loop's rhythm as seen in the state stream.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Rhythm {
+    /// (plant run, seq, send stamp) of the newest state.
+    last: Option<(u64, u64, u64)>,
+    /// The last interval between consecutive states, ns.
+    interval_ns: Option<u64>,
+    /// The period waited on: set once two intervals in a row agree.
+    period_ns: Option<u64>,
+}
+
+impl Rhythm {
+    /// A state of plant run `run` with sequence number `seq`, stamped `send_ns` by its sender.
+    pub fn observe_state(&mut self, run: u64, seq: u64, send_ns: u64) {
+        let interval = match self.last {
+            Some((r, s, t)) if r == run && seq == s + 1 && send_ns > t => Some(send_ns - t),
+            Some((r, s, _)) if r == run && seq <= s => return, // history re-delivered, or older
+            _ => None,
+        };
+        self.last = Some((run, seq, send_ns));
+        self.period_ns = match (self.interval_ns, interval) {
+            (Some(prev), Some(now)) if now.abs_diff(prev) <= prev / 4 && now >= MIN_LOCKED_PERIOD_NS => Some(now),
+            _ => None,
+        };
+        self.interval_ns = interval;
+    }
+
+    /// The period waited on, when the rhythm is known.
+    pub fn period_ns(&self) -> Option<u64> {
+        self.period_ns
+    }
+
+    /// How long to sleep from `now_ns`: when the rhythm is known, to the middle of a period
+    /// (half a period after the newest state's stamp, plus whole periods: [`MAX_STRIDE`] - 1
+    /// more for a loop faster than [`STRIDE_SPAN_NS`] a period, or the next middle when that
+    /// is past), else `poll_ns`; never more than [`MAX_SLEEP_NS`].
+    pub fn sleep_ns(&self, now_ns: u64, poll_ns: u64) -> u64 {
+        let (Some(period), Some((_, _, sent))) = (self.period_ns, self.last) else {
+            return poll_ns.min(MAX_SLEEP_NS);
+        };
+        let stride = stride_of(period);
+        let mid = sent.saturating_add(period / 2 + (stride - 1) * period);
+        let target = match mid.checked_sub(now_ns) {
+            Some(ahead) => now_ns + ahead,
+            None => mid + ((now_ns - mid) / period + 1) * period,
+        };
+        (target - now_ns).clamp(1, MAX_SLEEP_NS)
+    }
+}
+
+/// Every how many periods a loop of this period is looked at: fewer wake-ups of a fast loop,
+/// with room left in the buffer.
+pub fn stride_of(period_ns: u64) -> u64 {
+    (STRIDE_SPAN_NS / period_ns.max(1)).clamp(1, MAX_STRIDE)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn unknown_rhythm_polls_at_the_given_period() {
+        let mut r = Rhythm::default();
+        assert_eq!(r.sleep_ns(0, MS), MS);
+        r.observe_state(7, 0, 10 * MS);
+        r.observe_state(7, 1, 11 * MS);
+        assert_eq!(r.period_ns(), None, "one interval is not a rhythm yet");
+        assert_eq!(r.sleep_ns(11 * MS + 100, MS), MS);
+    }
+
+    #[test]
+    fn a_steady_loop_is_woken_on_in_the_middle_of_its_period() {
+        let mut r = Rhythm::default();
+        for k in 0..4 {
+            r.observe_state(7, k, 10 * MS + k * 2 * MS + (k % 2) * 10_000);
+        }
+        let period = r.period_ns().expect("locked");
+        assert!(period.abs_diff(2 * MS) <= 10_000);
+        let sent = 10 * MS + 3 * 2 * MS + 10_000;
+        // just after the state: sleep to half a period after it
+        assert_eq!(r.sleep_ns(sent + 50_000, MS), sent + period / 2 - (sent + 50_000));
+        // past the middle (the recorder was late): the next period's middle, not a burst now
+        let late = sent + period / 2 + 300_000;
+        let s = r.sleep_ns(late, MS);
+        assert_eq!(late + s, sent + period / 2 + period);
+        // a stalled loop: still a middle of its rhythm, several periods on
+        let stalled = sent + 10 * period + 1;
+        let s = r.sleep_ns(stalled, MS);
+        assert!(s <= period && (stalled + s - sent) % period == period / 2, "{s}");
+    }
+
+    #[test]
+    fn a_new_run_a_gap_or_a_changed_rate_forgets_the_rhythm() {
+        let steady = |r: &mut Rhythm, run: u64, from: u64, t0: u64| {
+            for k in 0..3 {
+                r.observe_state(run, from + k, t0 + k * 10 * MS);
+            }
+            assert!(r.period_ns().is_some());
+        };
+        let mut r = Rhythm::default();
+        steady(&mut r, 1, 0, 0);
+        r.observe_state(2, 0, 25 * MS); // a restarted plant
+        assert_eq!(r.period_ns(), None);
+
+        let mut r = Rhythm::default();
+        steady(&mut r, 1, 0, 0);
+        r.observe_state(1, 5, 50 * MS); // lost samples
+        assert_eq!(r.period_ns(), None);
+
+        let mut r = Rhythm::default();
+        steady(&mut r, 1, 0, 0);
+        r.observe_state(1, 3, 21 * MS); // the loop sped up tenfold
+        assert_eq!(r.period_ns(), None);
+        assert_eq!(r.sleep_ns(21 * MS, MS), MS);
+
+        let mut r = Rhythm::default();
+        steady(&mut r, 1, 0, 0);
+        r.observe_state(1, 2, 20 * MS); // the state's history, delivered again: ignored
+        assert!(r.period_ns().is_some());
+    }
+
+    #[test]
+    fn a_fast_loop_is_looked_at_every_few_periods_with_room_in_the_buffer() {
+        let mut r = Rhythm::default();
+        for k in 0..4 {
+            r.observe_state(1, k, k * MS);
+        }
+        let sent = 3 * MS;
+        // 1 ms periods: every third, in the middle of the third period after the newest state
+        assert_eq!(sent + 100 + r.sleep_ns(sent + 100, MS), sent + 2 * MS + MS / 2);
+        assert!(MAX_STRIDE < 4, "a look one period late must find the 4-sample buffer not full");
+    }
+
+    #[test]
+    fn a_back_to_back_loop_is_polled() {
+        let mut r = Rhythm::default();
+        for k in 0..10 {
+            r.observe_state(1, k, k * 20_000);
+        }
+        assert_eq!(r.period_ns(), None);
+        assert_eq!(r.sleep_ns(200_000, MS), MS);
+    }
+
+    #[test]
+    fn a_slow_loop_sleeps_at_most_the_cap() {
+        let mut r = Rhythm::default();
+        for k in 0..3 {
+            r.observe_state(1, k, k * 1_000 * MS);
+        }
+        assert!(r.sleep_ns(2_000 * MS + 1, MS) <= MAX_SLEEP_NS);
+    }
+}
