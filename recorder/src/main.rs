@@ -63,10 +63,12 @@ struct Cli {
     #[arg(long, default_value_t = 100)]
     flush_ms: u64,
     /// Look for samples every N ms while the loop's rhythm is unknown (before the loop, after
-    /// a restart, a loop faster than 2 kHz); once it is known, in the middle of a period, where
-    /// the loop is idle (every period, or every 2nd or 3rd of a loop faster than 3 ms). The loop's publishes then ring no socket of ours and wake nothing
-    /// of the recorder (docs/recording.md, measured). log_time is up to one period (or N ms)
-    /// after the arrival; a stream faster than 4 samples per N ms loses samples (sequence gaps).
+    /// a restart); once it is known, in the middle of a period, where the loop is idle (every
+    /// period, or every 2nd or 3rd of a loop faster than 3 ms); every 10 ms for a stream
+    /// faster than 2 kHz, which a 4-sample buffer cannot keep whole anyway. The loop's
+    /// publishes then ring no socket of ours and wake nothing of the recorder
+    /// (docs/recording.md, measured). log_time is up to a few periods (or N ms) after the
+    /// arrival; lost samples show as sequence gaps.
     #[arg(long, value_name = "N", default_value_t = 1, conflicts_with = "listen")]
     poll_ms: u64,
     /// Wake on the loop's doorbells instead of polling: log_time is the arrival time and no
@@ -202,8 +204,8 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     let until = cli.duration_s.map(|d| mono_now_ns().saturating_add((d * 1e9) as u64));
     let mut finals = FinalWatch::default();
     let mut rhythm = Rhythm::default();
-    // plant runs whose rhythm was caught (logged once each)
-    let mut locked_runs: Vec<u64> = Vec::new();
+    // plant runs whose rhythm was caught or found too fast (logged once each)
+    let mut told_runs: Vec<u64> = Vec::new();
     // this thread only copies samples out of shared memory and stamps them (a few us per
     // wake-up); encoding and writing happen on the writer thread, at low priority
     let end = loop {
@@ -223,9 +225,15 @@ fn run(cli: &Cli) -> Result<End, Fail> {
             finals.observe(&o);
             if let Observed::State(s) = &o {
                 rhythm.observe_state(s.plant_run_id, s.seq, s.send_mono_ns);
-                if let (Some(p), false, false) = (rhythm.period_ns(), cli.listen, locked_runs.contains(&s.plant_run_id)) {
-                    locked_runs.push(s.plant_run_id);
-                    eprintln!("recorder: plant run {}: period {:.3} ms, looking in the middle of every {}. period", shared::records::RunIdHex(s.plant_run_id), p as f64 / 1e6, recorder::rhythm::stride_of(p));
+                if !cli.listen && !told_runs.contains(&s.plant_run_id) {
+                    let run = shared::records::RunIdHex(s.plant_run_id);
+                    if let Some(p) = rhythm.period_ns() {
+                        told_runs.push(s.plant_run_id);
+                        eprintln!("recorder: plant run {run}: period {:.3} ms, looking in the middle of every {}. period", p as f64 / 1e6, recorder::rhythm::stride_of(p));
+                    } else if rhythm.too_fast() {
+                        told_runs.push(s.plant_run_id);
+                        eprintln!("recorder: plant run {run}: faster than 2 kHz, more than a 4-sample buffer keeps; looking every 10 ms, the recording has gaps (--listen follows such a stream more closely, at a cost to the loop)");
+                    }
                 }
             }
             let _ = tx.send((o, recv_ns));

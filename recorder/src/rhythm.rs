@@ -11,11 +11,18 @@
 //! within a quarter, and forgotten when a run changes or the intervals stop agreeing.
 //! Waking once per period loses nothing (the subscriber buffer holds 4 samples per stream); a
 //! loop that speeds up more than fourfold from one period to the next can lose samples until
-//! the new rhythm is caught (the sequence numbers show it).
+//! the new rhythm is caught (the sequence numbers show it). A stream faster than 2 kHz cannot
+//! be kept whole through a 4-sample buffer by any observer; it is looked at every 10 ms.
 
 /// Shortest period waited on: a faster loop has no idle half worth aiming at, and is polled
 /// every `--poll-ms`.
 pub const MIN_LOCKED_PERIOD_NS: u64 = 500_000;
+
+/// How often a stream faster than 2 kHz is looked at. No observer with the contract's 4-sample
+/// buffer keeps such a stream whole, so the file shows gaps however often it looks; looking
+/// rarely keeps the cost to the loop small (measured: 1 ms looks put a back-to-back loop's
+/// round-trip p99 at about 1.1-1.2x).
+pub const TOO_FAST_POLL_NS: u64 = 10_000_000;
 
 /// Longest sleep, however slow the loop: bounds how late a signal or a new run is seen.
 pub const MAX_SLEEP_NS: u64 = 100_000_000;
@@ -36,6 +43,9 @@ pub struct Rhythm {
     interval_ns: Option<u64>,
     /// The period waited on: set once two intervals in a row agree.
     period_ns: Option<u64>,
+    /// Two intervals in a row shorter than [`MIN_LOCKED_PERIOD_NS`]: a stream no 4-sample
+    /// buffer keeps whole, looked at every [`TOO_FAST_POLL_NS`].
+    too_fast: bool,
 }
 
 impl Rhythm {
@@ -51,6 +61,7 @@ impl Rhythm {
             (Some(prev), Some(now)) if now.abs_diff(prev) <= prev / 4 && now >= MIN_LOCKED_PERIOD_NS => Some(now),
             _ => None,
         };
+        self.too_fast = matches!((self.interval_ns, interval), (Some(prev), Some(now)) if prev < MIN_LOCKED_PERIOD_NS && now < MIN_LOCKED_PERIOD_NS);
         self.interval_ns = interval;
     }
 
@@ -59,13 +70,18 @@ impl Rhythm {
         self.period_ns
     }
 
+    /// The newest two intervals were both shorter than [`MIN_LOCKED_PERIOD_NS`].
+    pub fn too_fast(&self) -> bool {
+        self.too_fast
+    }
+
     /// How long to sleep from `now_ns`: when the rhythm is known, to the middle of a period
     /// (half a period after the newest state's stamp, plus whole periods: [`MAX_STRIDE`] - 1
     /// more for a loop faster than [`STRIDE_SPAN_NS`] a period, or the next middle when that
     /// is past), else `poll_ns`; never more than [`MAX_SLEEP_NS`].
     pub fn sleep_ns(&self, now_ns: u64, poll_ns: u64) -> u64 {
         let (Some(period), Some((_, _, sent))) = (self.period_ns, self.last) else {
-            return poll_ns.min(MAX_SLEEP_NS);
+            return if self.too_fast { TOO_FAST_POLL_NS } else { poll_ns.min(MAX_SLEEP_NS) };
         };
         let stride = stride_of(period);
         let mid = sent.saturating_add(period / 2 + (stride - 1) * period);
@@ -163,13 +179,28 @@ mod tests {
     }
 
     #[test]
-    fn a_back_to_back_loop_is_polled() {
+    fn a_back_to_back_loop_is_looked_at_rarely() {
         let mut r = Rhythm::default();
-        for k in 0..10 {
+        r.observe_state(1, 0, 0);
+        r.observe_state(1, 1, 20_000);
+        assert!(!r.too_fast(), "one short interval is not enough");
+        assert_eq!(r.sleep_ns(30_000, MS), MS);
+        for k in 2..10 {
             r.observe_state(1, k, k * 20_000);
         }
         assert_eq!(r.period_ns(), None);
-        assert_eq!(r.sleep_ns(200_000, MS), MS);
+        assert!(r.too_fast());
+        assert_eq!(r.sleep_ns(200_000, MS), TOO_FAST_POLL_NS);
+        // the next look finds a gap, then consecutive samples again: still too fast
+        r.observe_state(1, 500, 10 * MS);
+        assert!(!r.too_fast());
+        r.observe_state(1, 501, 10 * MS + 20_000);
+        r.observe_state(1, 502, 10 * MS + 40_000);
+        assert!(r.too_fast());
+        // the loop slows to 1 kHz: polled every poll_ns until the rhythm is caught
+        r.observe_state(1, 503, 11 * MS);
+        assert!(!r.too_fast());
+        assert_eq!(r.sleep_ns(11 * MS, MS), MS);
     }
 
     #[test]
