@@ -7,7 +7,7 @@
 //!   after warm-up (the binary's global allocator counts per thread);
 //! - `round_trip_us`: plant-side round trip to a zero-work controller process over iceoryx2
 //!   (spin and blocking waits), the same with the `recorder` attached, polling (its default)
-//!   and `--listen`, and without it again (the noise floor), alternated ten times
+//!   and `--listen`, and without it again (the noise floor), alternated twelve times
 //!   (`recorder_p99_ratio`, docs/recording.md), and in
 //!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking) as
 //!   the baseline;

@@ -68,21 +68,28 @@ fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(Ch
 /// How many times the configurations (no recorder, the default recorder, `--listen`, no
 /// recorder again) alternate in one measurement: each gets 1/ROUNDS of the samples in every
 /// round, so a machine whose load drifts during the bench weighs on all of them alike.
-const ROUNDS: usize = 10;
+const ROUNDS: usize = 12;
+
+/// The order of the configurations in each round: a Williams square, in which each one
+/// follows each other one equally often (a run measured after a busy one fared differently
+/// from one measured after an idle one on the development VM: 25 % apart at p99).
+const ORDERS: [[usize; 4]; 4] = [[0, 1, 3, 2], [1, 2, 0, 3], [2, 3, 1, 0], [3, 0, 2, 1]];
 
 /// The iceoryx2 round trip without a recorder, with the default (polling) recorder, with
 /// `recorder --listen` and without a recorder again, alternated [`ROUNDS`] times in the same
-/// run; each row pools its rounds, each ratio is a pooled p99 over the bare loop's. The second
-/// bare loop is the noise floor: how far two identical configurations land apart in the same
-/// run (ratio key `... none`). `paced`: one round trip per millisecond (a 1 kHz loop) instead
-/// of back to back. Without a recorder binary only the bare row.
+/// run in balanced orders ([`ORDERS`]). Each row pools its rounds; each ratio is a pooled p99
+/// over the bare loop's pooled p99. The second bare loop is the noise floor: how far two
+/// identical configurations land apart (ratio key `..., none`).
+/// `paced`: one round trip per millisecond (a 1 kHz loop) instead of back to back. Without a
+/// recorder binary only the bare row and the floor.
 pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usize, paced: bool, rows: &mut Vec<RoundTrip>, ratios: &mut Vec<(&'static str, f64)>) -> Result<(), String> {
     let kinds = [Attached::None, Attached::Polling, Attached::Listening, Attached::None];
     let mut pooled: Vec<LatencyRecorder> = kinds.iter().map(|_| LatencyRecorder::new(0)).collect();
     let per_round = n.div_ceil(ROUNDS);
     let mut have_recorder = true;
     for round in 0..ROUNDS {
-        for (k, attached) in kinds.iter().enumerate() {
+        for k in ORDERS[round % ORDERS.len()] {
+            let attached = &kinds[k];
             if *attached != Attached::None && !have_recorder {
                 continue;
             }
@@ -96,18 +103,18 @@ pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usi
     }
     let bare = stats_row(transport_name(Attached::None, paced), wait, (STATE_BYTES, TORQUE_BYTES), &pooled[0]);
     rows.push(bare.clone());
-    let floor = pooled[3].stats().p99 / bare.p99;
-    if !have_recorder {
+    // pooled p99s, not a median over rounds: a recorder that stalls the loop in some rounds
+    // only is a real tail, which a median would hide
+    let ratio_to_bare = |k: usize| pooled[k].stats().p99 / bare.p99;
+    if have_recorder {
+        for k in [1, 2] {
+            rows.push(stats_row(transport_name(kinds[k], paced), wait, (STATE_BYTES, TORQUE_BYTES), &pooled[k]));
+            ratios.push((ratio_key(wait, paced, kinds[k]), ratio_to_bare(k)));
+        }
+    } else {
         eprintln!("bench: no recorder binary next to {}; the recorder rows are left out", exe.display());
-        ratios.push((ratio_key(wait, paced, Attached::None), floor));
-        return Ok(());
     }
-    for k in [1, 2] {
-        let with = stats_row(transport_name(kinds[k], paced), wait, (STATE_BYTES, TORQUE_BYTES), &pooled[k]);
-        ratios.push((ratio_key(wait, paced, kinds[k]), with.p99 / bare.p99));
-        rows.push(with);
-    }
-    ratios.push((ratio_key(wait, paced, Attached::None), floor));
+    ratios.push((ratio_key(wait, paced, Attached::None), ratio_to_bare(3)));
     Ok(())
 }
 
