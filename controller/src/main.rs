@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use controller::offline::{run_offline, GainUpdate, LawChoice, LawKind, OfflineRun, SolverKind};
+use controller::offline::{run_offline, GainUpdate, LawChoice, LawError, LawKind, OfflineRun, SolverKind};
 use controller::options::ConfigArgs;
 use controller::records::TrackingSummary;
 use shared::choice::WaitStrategy;
@@ -211,13 +211,13 @@ struct LawArgs {
 }
 
 impl LawArgs {
-    fn prepare(&self, config: &Config) -> Result<LawChoice, String> {
+    fn prepare(&self, config: &Config) -> Result<LawChoice, LawError> {
         if self.law == LawKind::OfflineTable && self.gain_update == GainUpdate::Async {
             // Harmless, so a warning: launchers may pass their realtime default through.
             eprintln!("controller: --gain-update async has no effect with --law offline-table (the table law never solves on line)");
         }
         if self.law == LawKind::Online && self.table.is_some() {
-            return Err("--table needs --law offline-table".into());
+            return Err(LawError::TableWithoutTableLaw);
         }
         LawChoice::prepare(
             config,
@@ -403,7 +403,7 @@ fn replay(args: ReplayArgs) -> ExitCode {
             return Err(format!("--tolerance: {} must be finite and >= 0", args.tolerance));
         }
         let budget = args.solve_budget_ms.map(|ms| positive_seconds("--solve-budget-ms", ms / 1e3)).transpose().map_err(|e| e.to_string())?;
-        let law = args.law.prepare(&config)?;
+        let law = args.law.prepare(&config).map_err(|e| e.to_string())?;
         Ok((config, budget, law))
     })();
     let (config, solve_budget, law) = match prepared {

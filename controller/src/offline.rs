@@ -25,6 +25,38 @@ pub fn make_solver(kind: SolverKind) -> Box<dyn LmiSolver> {
     }
 }
 
+/// Why a law could not be chosen or built (bad input: the options or the table file).
+#[derive(Debug, thiserror::Error)]
+pub enum LawError {
+    /// `--table` given to the online law.
+    #[error("--table needs --law offline-table")]
+    TableWithoutTableLaw,
+    /// The `--table` file is unusable (unreadable, another model, failed verification).
+    #[error("--table {}: {source}", path.display())]
+    TableFile { path: PathBuf, source: crate::table::TableError },
+    /// The ellipsoid table cannot be built or used for this configuration.
+    #[error("offline table: {0}")]
+    Table(crate::table::TableError),
+}
+
+/// Why `controller offline` stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum OfflineError {
+    #[error(transparent)]
+    Law(#[from] LawError),
+    /// `--out`, a case directory or a file in it.
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Figure(#[from] report::PlotError),
+}
+
+impl OfflineError {
+    fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OfflineError + '_ {
+        move |source| OfflineError::Io { path: path.to_path_buf(), source }
+    }
+}
+
 /// Everything that selects and builds a law; the table (if any) is built or loaded once.
 #[derive(Clone)]
 pub struct LawChoice {
@@ -49,15 +81,15 @@ impl LawChoice {
         gain_update: GainUpdate,
         interpolate: bool,
         table_path: Option<&Path>,
-    ) -> Result<LawChoice, String> {
+    ) -> Result<LawChoice, LawError> {
         let table = match law {
             LawKind::Online => None,
             LawKind::OfflineTable => {
                 let spec = model_spec(config, formulation, vertices);
                 let table = match table_path {
                     Some(p) => crate::table::EllipsoidTable::load_for_config(p, config, &spec)
-                        .map_err(|e| format!("--table {}: {e}", p.display()))?,
-                    None => crate::table::EllipsoidTable::build_for_config(config, &spec).map_err(|e| format!("offline table: {e}"))?,
+                        .map_err(|source| LawError::TableFile { path: p.to_path_buf(), source })?,
+                    None => crate::table::EllipsoidTable::build_for_config(config, &spec).map_err(LawError::Table)?,
                 };
                 Some(table)
             }
@@ -66,12 +98,12 @@ impl LawChoice {
     }
 
     /// A fresh law instance (one per run / plant case).
-    pub fn make(&self, config: &Config, budget: Option<std::time::Duration>) -> Result<Box<dyn ControlLaw>, String> {
+    pub fn make(&self, config: &Config, budget: Option<std::time::Duration>) -> Result<Box<dyn ControlLaw>, LawError> {
         let spec = model_spec(config, self.formulation, self.vertices);
         match (&self.table, self.gain_update) {
             (Some(table), _) => crate::table::TableController::new(config, spec, table.clone(), self.interpolate)
                 .map(|c| Box::new(c) as Box<dyn ControlLaw>)
-                .map_err(|e| format!("offline table: {e}")),
+                .map_err(LawError::Table),
             (None, GainUpdate::Sync) => Ok(Box::new(RhcController::new(config, spec, make_solver(self.solver), budget))),
             (None, GainUpdate::Async) => Ok(Box::new(crate::async_law::AsyncRhc::new(config, spec, make_solver(self.solver), budget))),
         }
@@ -173,18 +205,18 @@ struct OfflineSummary<'a> {
 
 /// Runs every case, writing `out/<case>/trajectory.csv`, `out/summary.json` and the figures.
 /// The summary is rewritten after each case, so an interrupted run leaves a valid file.
-pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, String> {
-    fs::create_dir_all(&run.out).map_err(|e| format!("--out {}: {e}", run.out.display()))?;
+pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, OfflineError> {
+    fs::create_dir_all(&run.out).map_err(OfflineError::io(&run.out))?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
     for (i, case) in run.cases.iter().enumerate() {
         let name = case_name(case);
         let dir = run.out.join(&name);
-        fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        fs::create_dir_all(&dir).map_err(OfflineError::io(&dir))?;
         let csv_path = dir.join("trajectory.csv");
-        let file = fs::File::create(&csv_path).map_err(|e| format!("{}: {e}", csv_path.display()))?;
+        let file = fs::File::create(&csv_path).map_err(OfflineError::io(&csv_path))?;
         let mut csv = BufWriter::new(file);
-        writeln!(csv, "{CSV_HEADER}").map_err(|e| e.to_string())?;
+        writeln!(csv, "{CSV_HEADER}").map_err(OfflineError::io(&csv_path))?;
         let mut controller = run.law.make(config, None)?;
         let label = format!("{}, mass x{}, inertia x{}", run.law.label(), case.mass_scale, case.inertia_scale);
         let mut monitor = AssuranceMonitor::new(config);
@@ -199,9 +231,9 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
             |k, _| meter.set(k as u64, || case_label.clone()),
             run.pace,
         )
-        .map_err(|e| format!("{}: {e}", csv_path.display()))?;
+        .map_err(OfflineError::io(&csv_path))?;
         meter.finish(&case_label);
-        csv.flush().map_err(|e| format!("{}: {e}", csv_path.display()))?;
+        csv.flush().map_err(OfflineError::io(&csv_path))?;
         // The printed polytope's defect is structural: the same at every step.
         let reason = controller.structural_infeasibility();
         let labels = RunLabels {
@@ -224,15 +256,16 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
     Ok(summaries)
 }
 
-pub fn write_summary(out: &Path, cases: &[TrackingSummary]) -> Result<(), String> {
+/// `out/summary.json`, replaced whole: a reader never sees a half-written summary, and a
+/// failed write leaves no temporary.
+pub fn write_summary(out: &Path, cases: &[TrackingSummary]) -> Result<(), OfflineError> {
     let path = out.join("summary.json");
-    let text = shared::records::json_text(&OfflineSummary { cases }).map_err(|e| e.to_string())?;
-    // a reader never sees a half-written summary, and a failed write leaves no temporary
-    runtime::files::write_atomic(&path, &text).map_err(|e| format!("{}: {e}", path.display()))
+    let text = shared::records::json_text(&OfflineSummary { cases }).map_err(|e| OfflineError::Io { path: path.clone(), source: e.into() })?;
+    runtime::files::write_atomic(&path, &text).map_err(OfflineError::io(&path))
 }
 
 /// The paper's Fig. 2-4 (u_e1, u_e2, x-y paths) plus the position error, all cases per figure.
-pub fn draw_figures(out: &Path, config: &Config, runs: &[(String, Vec<StepRecord>)]) -> Result<(), String> {
+pub fn draw_figures(out: &Path, config: &Config, runs: &[(String, Vec<StepRecord>)]) -> Result<(), report::PlotError> {
     let series = |f: &dyn Fn(&StepRecord) -> (f64, f64)| -> Vec<Series<'static>> {
         runs.iter()
             .enumerate()
@@ -270,7 +303,7 @@ pub fn draw_figures(out: &Path, config: &Config, runs: &[(String, Vec<StepRecord
 /// `assurance.png`: the relative decrease margin of every case (clipped to [-2, 2]: 0 is the
 /// certificate's bound, 1 no decrease at all), and `mass_estimate.png`: the estimated mass and
 /// inertia scales nominal beta / beta_hat and nominal alpha / alpha_hat.
-fn draw_assurance(path: &std::path::Path, nominal: &shared::model::RobotParams, runs: &[(String, Vec<StepRecord>)]) -> Result<(), String> {
+fn draw_assurance(path: &std::path::Path, nominal: &shared::model::RobotParams, runs: &[(String, Vec<StepRecord>)]) -> Result<(), report::PlotError> {
     let series = |f: &dyn Fn(&StepRecord) -> Option<f64>| -> Vec<Series<'static>> {
         runs.iter()
             .enumerate()
@@ -307,7 +340,7 @@ fn draw_assurance(path: &std::path::Path, nominal: &shared::model::RobotParams, 
 /// Builds the law before any plant connects, seeding its gain if asked (`controller run` and
 /// `controller replay` build it the same way). Returns the law and whether the start-up solve gave a gain (None:
 /// not attempted).
-pub fn build_law(config: &Config, choice: &LawChoice, seed: bool) -> Result<(Box<dyn ControlLaw>, Option<bool>), String> {
+pub fn build_law(config: &Config, choice: &LawChoice, seed: bool) -> Result<(Box<dyn ControlLaw>, Option<bool>), LawError> {
     let mut law = choice.make(config, None)?;
     let mut seeded = None;
     if seed && choice.law == LawKind::Online {

@@ -83,8 +83,8 @@ pub enum ReplayError {
     BadConfig(PathBuf, String),
     #[error("{0}: no closed-loop torque to compare (an empty recording, or one without the controller's answers)")]
     Nothing(PathBuf),
-    #[error("{0}")]
-    Law(String),
+    #[error(transparent)]
+    Law(#[from] crate::offline::LawError),
 }
 
 impl ReplayError {

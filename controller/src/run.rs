@@ -627,8 +627,8 @@ pub enum RunError {
     #[error(transparent)]
     Record(#[from] RowWriteError),
     /// The law's options (e.g. `--table`) are unusable.
-    #[error("{0}")]
-    Law(String),
+    #[error(transparent)]
+    Law(#[from] controller::offline::LawError),
     /// A real-time request was refused with `--strict-rt`.
     #[error("{0}")]
     Rt(String),

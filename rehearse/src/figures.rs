@@ -6,6 +6,7 @@ use std::path::Path;
 
 use report::latency::{level_label, log_histogram, percentile_chart, split_levels, Level, Unit};
 use report::plots::{line_chart, Series, PALETTE};
+use report::PlotError;
 use serde_json::Value;
 use shared::config::Config;
 use shared::timing::{parse_hgrm, percentile_supported};
@@ -51,7 +52,7 @@ pub(crate) fn csv_points(path: &Path, x: &str, y: &str) -> Vec<(f64, f64)> {
 }
 
 /// A per-step series in a readable unit, with `levels` drawn as labelled dashed lines.
-pub(crate) fn series_png(path: &Path, title: &str, name: &str, points_us: Vec<(f64, f64)>, levels: &[Level]) -> Result<(), String> {
+pub(crate) fn series_png(path: &Path, title: &str, name: &str, points_us: Vec<(f64, f64)>, levels: &[Level]) -> Result<(), PlotError> {
     let data_max = points_us.iter().map(|p| p.1).fold(0.0, f64::max);
     let unit = Unit::for_max_us(data_max);
     let (shown, off) = split_levels(levels, data_max.max(1e-9));
@@ -85,9 +86,9 @@ fn levels_of(name: &str, budget_us: Option<f64>, wall_period_us: Option<f64>) ->
 
 pub(crate) fn draw(dir: &Path, plant_dir: &Path, ctl_dir: &Path, realtime: bool, config: &Config) -> Vec<String> {
     let mut errors = Vec::new();
-    let mut note = |r: Result<(), String>| {
+    let mut note = |r: Result<(), PlotError>| {
         if let Err(e) = r {
-            errors.push(e);
+            errors.push(e.to_string());
         }
     };
     let key = |file: &str, k: &str| read_json(&dir.join(file)).and_then(|v| v.get(k).and_then(Value::as_f64));

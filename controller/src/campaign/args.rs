@@ -166,7 +166,7 @@ impl CampaignArgs {
             !self.no_interpolate,
             self.table.as_deref(),
         )
-        .map_err(|e| CampaignError::bad(if self.table.is_some() { "--table" } else { "--law" }, e))?;
+        .map_err(|e| CampaignError::bad(if self.table.is_some() { "--table" } else { "--law" }, e.to_string()))?;
         let threads = self.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
         Ok(Plan {
             criteria: Criteria { settle_by_s: self.settle_by_s, u_max: config.limits.u_max },

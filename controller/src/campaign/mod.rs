@@ -45,9 +45,9 @@ pub enum CampaignError {
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error("figure: {0}")]
-    Figure(String),
+    Figure(#[from] report::PlotError),
     #[error("law: {0}")]
-    Law(String),
+    Law(#[from] crate::offline::LawError),
 }
 
 impl CampaignError {

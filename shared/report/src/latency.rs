@@ -101,8 +101,8 @@ const GREY: RGBColor = RGBColor(150, 150, 150);
 /// HdrHistogram's percentile distribution: latency (y) against percentile on the nines axis.
 /// `points` are `(percentile fraction, us)` from a `.hgrm` file; those beyond what `n` samples
 /// support (p > 1 - 1/n) are drawn dashed grey; p = 1 has no place on the axis.
-pub fn percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f64)], n: u64, levels: &[Level]) -> Result<(), String> {
-    let e = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+pub fn percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f64)], n: u64, levels: &[Level]) -> Result<(), crate::PlotError> {
+    let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let pts: Vec<(f64, f64)> = points.iter().filter(|p| p.0 < 1.0 && p.1.is_finite()).map(|&(p, v)| (nines_x(p), v)).collect();
@@ -180,8 +180,8 @@ pub fn percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f6
 
 /// A histogram of `(value us, count)` in [`bin_count`] log-spaced bins, count on a log scale,
 /// values in a readable unit, with `levels` as labelled vertical lines.
-pub fn log_histogram(path: &Path, title: &str, name: &str, values: &[(f64, u64)], levels: &[Level]) -> Result<(), String> {
-    let e = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+pub fn log_histogram(path: &Path, title: &str, name: &str, values: &[(f64, u64)], levels: &[Level]) -> Result<(), crate::PlotError> {
+    let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let n: u64 = values.iter().map(|v| v.1).sum();

@@ -6,3 +6,19 @@ pub mod plots;
 pub mod progress;
 pub mod scatter;
 pub mod style;
+
+use std::path::{Path, PathBuf};
+
+/// A figure that could not be drawn or written: the file and the drawing library's reason.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {detail}", path.display())]
+pub struct PlotError {
+    pub path: PathBuf,
+    pub detail: String,
+}
+
+impl PlotError {
+    pub(crate) fn new(path: &Path, detail: &dyn std::fmt::Display) -> PlotError {
+        PlotError { path: path.to_path_buf(), detail: detail.to_string() }
+    }
+}

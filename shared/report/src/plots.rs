@@ -61,10 +61,10 @@ pub fn line_chart(
     series: &[Series<'_>],
     log_y: bool,
     equal_aspect: bool,
-) -> Result<(), String> {
+) -> Result<(), crate::PlotError> {
     let size = if equal_aspect { (800, 800) } else { (1000, 600) };
     let root = BitMapBackend::new(path, size).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    root.fill(&WHITE).map_err(|e| crate::PlotError::new(path, &e))?;
     let ((x0, x1), (y0, y1)) = bounds(series, log_y, equal_aspect);
     let mut builder = ChartBuilder::on(&root);
     builder.caption(title, ("sans-serif", 24)).margin(15).x_label_area_size(45).y_label_area_size(70);
@@ -79,7 +79,7 @@ pub fn line_chart(
                 .y_desc(y_label)
                 .light_line_style(RGBColor(235, 235, 235))
                 .draw()
-                .map_err(|e| e.to_string())?;
+                .map_err(|e| crate::PlotError::new(path, &e))?;
             for s in series {
                 let color = *s.color;
                 let pts: Vec<(f64, f64)> =
@@ -88,13 +88,13 @@ pub fn line_chart(
                 if s.dashed {
                     chart
                         .draw_series(DashedLineSeries::new(pts, 6, 4, style))
-                        .map_err(|e| e.to_string())?
+                        .map_err(|e| crate::PlotError::new(path, &e))?
                         .label(s.label.clone())
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
                 } else {
                     chart
                         .draw_series(LineSeries::new(pts, style))
-                        .map_err(|e| e.to_string())?
+                        .map_err(|e| crate::PlotError::new(path, &e))?
                         .label(s.label.clone())
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
                 }
@@ -105,14 +105,14 @@ pub fn line_chart(
                 .border_style(BLACK)
                 .position(SeriesLabelPosition::UpperRight)
                 .draw()
-                .map_err(|e| e.to_string())?;
+                .map_err(|e| crate::PlotError::new(path, &e))?;
         }};
     }
     if log_y {
-        draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale()).map_err(|e| e.to_string())?);
+        draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale()).map_err(|e| crate::PlotError::new(path, &e))?);
     } else {
-        draw!(builder.build_cartesian_2d(x0..x1, y0..y1).map_err(|e| e.to_string())?);
+        draw!(builder.build_cartesian_2d(x0..x1, y0..y1).map_err(|e| crate::PlotError::new(path, &e))?);
     }
-    root.present().map_err(|e| format!("{}: {e}", path.display()))?;
+    root.present().map_err(|e| crate::PlotError::new(path, &e))?;
     Ok(())
 }

@@ -53,8 +53,8 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
 }
 
 /// Draws the map to a PNG file; the colour bar's ends are the values' range.
-pub fn scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Result<(), String> {
-    let e = |e: &dyn std::fmt::Display| e.to_string();
+pub fn scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Result<(), crate::PlotError> {
+    let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 800)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let (plot, bar) = root.split_horizontally(880);
@@ -123,7 +123,7 @@ pub fn scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Resu
             Rectangle::new([(0.0, a), (1.0, b)], ramp((i as f64 + 0.5) / steps as f64).filled())
         }))
         .map_err(|x| e(&x))?;
-    root.present().map_err(|x| format!("{}: {x}", path.display()))?;
+    root.present().map_err(|x| e(&x))?;
     Ok(())
 }
 
