@@ -254,7 +254,7 @@ pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>)
     // presence thread nor Zenoh's threads (started above) inherit it.
     spawn_presence_thread::<R::In>(s.ipc.clone(), R::LOCAL_PEER_NODE, s.presence_interval, tx_presence, waker.clone());
     if let Err(e) = s.rt.apply("bridge") {
-        return (fatal("failed", Exit::Failed, e), None);
+        return (fatal("failed", Exit::Failed, e.to_string()), None);
     }
 
     let link = LocalLink::<R>::new(s.ipc.clone());

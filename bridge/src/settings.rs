@@ -25,6 +25,12 @@ impl From<String> for BadOption {
     }
 }
 
+impl From<runtime::rt::RtError> for BadOption {
+    fn from(e: runtime::rt::RtError) -> Self {
+        BadOption(e.to_string())
+    }
+}
+
 impl From<&str> for BadOption {
     fn from(message: &str) -> Self {
         BadOption(message.to_string())

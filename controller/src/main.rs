@@ -287,7 +287,10 @@ fn run_controller(args: RunArgs) -> ExitCode {
             .map(|ms| positive_seconds("--solve-budget-ms", ms / 1e3))
             .transpose()?;
         shared::contract::validate_prefix(&args.prefix).map_err(|e| ConfigError::new("--prefix", e.to_string()))?;
-        args.rt.merged_with(&config.rt.controller).validate().map_err(|e| ConfigError::new("--cpu/--fifo-priority", e))?;
+        args.rt.merged_with(&config.rt.controller).validate().map_err(|e| match e {
+            runtime::rt::RtError::BadValue { option, message } => ConfigError::new(option, message),
+            other => ConfigError::new("--cpu/--fifo-priority", other.to_string()),
+        })?;
         args.faults.validate().map_err(|e| ConfigError::new("--fault", e))?;
         args.runs.validate()?;
         Ok((config, plant_timeout, state_timeout, solve_budget))

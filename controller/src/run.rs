@@ -630,8 +630,8 @@ pub enum RunError {
     #[error(transparent)]
     Law(#[from] controller::offline::LawError),
     /// A real-time request was refused with `--strict-rt`.
-    #[error("{0}")]
-    Rt(String),
+    #[error(transparent)]
+    Rt(runtime::rt::RtError),
     /// The endpoint failed during the run.
     #[error("iceoryx2: {0}")]
     Ipc(IpcError),

@@ -135,10 +135,10 @@ impl RowSink for Recorder<'_> {
 type ResumePoint = (u64, State, Input);
 
 /// `--resume-from`: the point after the file's last logged period.
-fn resume_point(path: &Path, plant: &Plant) -> Result<Option<ResumePoint>, (u8, String)> {
+fn resume_point(path: &Path, plant: &Plant) -> Result<Option<ResumePoint>, Fail> {
     // only the header and the end: the file of a long run may be gigabytes
-    let (head, tail) = read_head_and_tail("--resume-from", path, RESUME_TAIL_BYTES).map_err(|e| (2, e.to_string()))?;
-    let last = last_period(&(head + &tail)).map_err(|e| (2, format!("--resume-from {}: {e}", path.display())))?;
+    let (head, tail) = read_head_and_tail("--resume-from", path, RESUME_TAIL_BYTES).map_err(|e| Fail::BadInput(e.to_string()))?;
+    let last = last_period(&(head + &tail)).map_err(|e| Fail::BadInput(format!("--resume-from {}: {e}", path.display())))?;
     Ok(last.map(|(seq, z, u)| {
         let (z, u) = (State::from_column_slice(&z), Input::new(u[0], u[1]));
         let next = integrate_zoh(&plant.gains(), &z, &u, plant.period_s(), plant.substeps());
@@ -146,12 +146,50 @@ fn resume_point(path: &Path, plant: &Plant) -> Result<Option<ResumePoint>, (u8, 
     }))
 }
 
-/// A rejected argument: exit code 2.
-fn bad(msg: String) -> Result<(), (u8, String)> {
-    Err((2, msg))
+/// Why the plant stopped before or instead of its loop; [`Fail::code`] is the one mapping to
+/// exit codes (listed in `--help`).
+#[derive(Debug, thiserror::Error)]
+enum Fail {
+    /// An option, the configuration, a file, the prefix or --out (exit 2).
+    #[error("{0}")]
+    BadInput(String),
+    /// I/O, IPC, a refused real-time request with --strict-rt (exit 1).
+    #[error("{0}")]
+    Failed(String),
+    /// No controller appeared in time (exit 3).
+    #[error("{0}")]
+    NoController(String),
+    /// Stopped by a signal before the loop (exit 128 + n).
+    #[error("{detail}")]
+    Signalled { detail: String, code: u8 },
 }
 
-fn check_range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), (u8, String)> {
+impl Fail {
+    fn code(&self) -> u8 {
+        match self {
+            Fail::BadInput(_) => 2,
+            Fail::Failed(_) => 1,
+            Fail::NoController(_) => 3,
+            Fail::Signalled { code, .. } => *code,
+        }
+    }
+
+    /// How summary.json names this end.
+    fn end(&self) -> &'static str {
+        match self {
+            Fail::BadInput(_) | Fail::Failed(_) => "failed",
+            Fail::NoController(_) => "controller_absent",
+            Fail::Signalled { .. } => "interrupted",
+        }
+    }
+}
+
+/// A rejected argument: exit code 2.
+fn bad(msg: String) -> Result<(), Fail> {
+    Err(Fail::BadInput(msg))
+}
+
+fn check_range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
     if v.is_finite() && v > lo_excl && v <= hi_incl {
         Ok(())
     } else {
@@ -159,7 +197,7 @@ fn check_range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), (u8
     }
 }
 
-fn resolve(cli: &Cli) -> Result<Config, (u8, String)> {
+fn resolve(cli: &Cli) -> Result<Config, Fail> {
     check_range("--mass-scale", cli.mass_scale, 0.0, 100.0)?;
     check_range("--inertia-scale", cli.inertia_scale, 0.0, 100.0)?;
     check_range("--time-scale", cli.time_scale, 0.0, 1000.0)?;
@@ -168,24 +206,24 @@ fn resolve(cli: &Cli) -> Result<Config, (u8, String)> {
         bad(format!("--spin-us: {} must be <= 1000000", cli.spin_us))?;
     }
     let mut config = match &cli.config {
-        Some(path) => runtime::files::load_config(path).map_err(|e| (2, e.to_string()))?,
+        Some(path) => runtime::files::load_config(path).map_err(|e| Fail::BadInput(e.to_string()))?,
         None => Config::default(),
     };
     if let Some(d) = cli.duration {
         check_range("--duration", d, 0.0, 1e9)?;
         config.simulation.duration_s = d;
     }
-    config.validate().map_err(|e| (2, e.to_string()))?;
+    config.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
     if let Some(m) = cli.deadline_margin_us {
         let half_period_us = config.simulation.period_s / cli.time_scale * 1e6 / 2.0;
         if !(m.is_finite() && m >= 0.0 && m < half_period_us) {
             bad(format!("--deadline-margin-us: {m} must be >= 0 and < half the wall-clock period ({half_period_us} us)"))?;
         }
     }
-    cli.rt.validate().map_err(|e| (2, e))?;
-    cli.rt.merged_with(&config.rt.plant).validate().map_err(|e| (2, format!("{e} (with [rt.plant] of the configuration)")))?;
-    cli.faults.validate().map_err(|e| (2, e))?;
-    cli.runs.validate().map_err(|e| (2, format!("{}: {}", e.field, e.message)))?;
+    cli.rt.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
+    cli.rt.merged_with(&config.rt.plant).validate().map_err(|e| Fail::BadInput(format!("{e} (with [rt.plant] of the configuration)")))?;
+    cli.faults.validate().map_err(Fail::BadInput)?;
+    cli.runs.validate().map_err(|e| Fail::BadInput(format!("{}: {}", e.field, e.message)))?;
     if let Some(w) = cli.lockstep_watchdog_s {
         check_range("--lockstep-watchdog-s", w, 0.0, 86_400.0)?;
     }
@@ -207,9 +245,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match real_main(&cli) {
         Ok(code) => ExitCode::from(code),
-        Err((code, msg)) => {
-            eprintln!("plant: {msg}");
-            ExitCode::from(code)
+        Err(fail) => {
+            eprintln!("plant: {fail}");
+            ExitCode::from(fail.code())
         }
     }
 }
@@ -218,14 +256,14 @@ fn main() -> ExitCode {
 /// order of start-up (validate, claim --out, real-time setup, endpoint, wait for the
 /// controller), the loop, and the summary written on every path out; each early exit writes
 /// the summary of what it got to, which needs the same locals.
-fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
+fn real_main(cli: &Cli) -> Result<u8, Fail> {
     let config = resolve(cli)?;
     // NOTIFY_SOCKET and WATCHDOG_USEC are inputs too: unusable ones are refused here, not
     // found out when systemd kills a plant that never said it was ready
-    runtime::notify::init_from_env().map_err(|e| (2, e.to_string()))?;
+    runtime::notify::init_from_env().map_err(|e| Fail::BadInput(e.to_string()))?;
     let ipc = IpcConfig::new(&cli.prefix)
         .and_then(|c| c.with_root_from(cli.iceoryx2_root.as_deref(), &config))
-        .map_err(|e| (2, e.to_string()))?;
+        .map_err(|e| Fail::BadInput(e.to_string()))?;
     let wait = match cli.wait {
         WaitStrategy::Block => WaitMode::Block,
         WaitStrategy::Spin => WaitMode::SpinThenBlock { spin_us: cli.spin_us },
@@ -254,18 +292,18 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
     let mut ep = match PlantEndpoint::new(&ipc) {
         Ok(ep) => ep,
         Err(e @ (IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. })) => {
-            return Err((2, format!("--prefix: {e}")))
+            return Err(Fail::BadInput(format!("--prefix: {e}")))
         }
         // names --iceoryx2-root or --prefix itself
-        Err(e @ IpcError::Domain(_)) => return Err((2, e.to_string())),
-        Err(e) => return Err((1, e.to_string())),
+        Err(e @ IpcError::Domain(_)) => return Err(Fail::BadInput(e.to_string())),
+        Err(e) => return Err(Fail::Failed(e.to_string())),
     };
     // (after reading --resume-from: it may name the file this run is about to replace)
-    let out = cli.runs.claim(&cli.out, "plant").map_err(|e| (2, e.to_string()))?;
+    let out = cli.runs.claim(&cli.out, "plant").map_err(|e| Fail::BadInput(e.to_string()))?;
     eprintln!("plant: writing to {}", out.path().display());
     let csv_path = out.join("plant.csv");
-    let file = RowFile::create(&csv_path, PLANT_CSV_HEADER).map_err(|e| (2, e.to_string()))?;
-    let csv = CsvLog::new(file, false).map_err(|e| (1, format!("{}: {e}", csv_path.display())))?;
+    let file = RowFile::create(&csv_path, PLANT_CSV_HEADER).map_err(|e| Fail::BadInput(e.to_string()))?;
+    let csv = CsvLog::new(file, false).map_err(|e| Fail::Failed(format!("{}: {e}", csv_path.display())))?;
     let safe = SafeInput::from_config(&config, plant.gains());
     let mut watchdog = WatchdogOptions::from_config(&config, safe);
     watchdog.lockstep_timeout = match cli.lockstep_watchdog_s {
@@ -296,18 +334,18 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
         }),
     };
     // Every exit after this point leaves a summary.
-    let early_exit = |plant: &Plant, end: &str, detail: String, code: u8, rt: serde_json::Value| -> (u8, String) {
-        let mut s = PlantSummary::without_loop(labels.clone(), steps, plant, &config, end, Some(detail.clone()), code as i32);
+    let early_exit = |plant: &Plant, fail: Fail, rt: serde_json::Value| -> Fail {
+        let mut s = PlantSummary::without_loop(labels.clone(), steps, plant, &config, fail.end(), Some(fail.to_string()), fail.code() as i32);
         s.rt = rt;
         if let Err(e) = write_summary(out.path(), &s) {
             eprintln!("plant: {e}");
         }
-        (code, detail)
+        fail
     };
 
     let rt = match cli.rt.merged_with(&config.rt.plant).apply("plant") {
         Ok(report) => serde_json::to_value(&report).unwrap_or_default(),
-        Err(e) => return Err(early_exit(&plant, "failed", e, 1, serde_json::Value::Null)),
+        Err(e) => return Err(early_exit(&plant, Fail::Failed(e.to_string()), serde_json::Value::Null)),
     };
 
     if cli.mode == Mode::Realtime {
@@ -350,13 +388,13 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
         Ok(true) => {}
         Ok(false) => {
             let msg = format!("controller did not appear within {} s (prefix {:?})", cli.controller_timeout_s, cli.prefix);
-            return Err(early_exit(&plant, "controller_absent", msg, 3, rt));
+            return Err(early_exit(&plant, Fail::NoController(msg), rt));
         }
         Err(IpcError::Interrupted) => {
             let code = runtime::signals::exit_code();
-            return Err(early_exit(&plant, "interrupted", "stopped by a signal while waiting for the controller".into(), code, rt));
+            return Err(early_exit(&plant, Fail::Signalled { detail: "stopped by a signal while waiting for the controller".into(), code }, rt));
         }
-        Err(e) => return Err(early_exit(&plant, "failed", e.to_string(), 1, rt)),
+        Err(e) => return Err(early_exit(&plant, Fail::Failed(e.to_string()), rt)),
     }
 
     let opts = LoopOptions {
@@ -376,7 +414,7 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
     };
     let checkpoints = match FileWriter::spawn("checkpoints") {
         Ok(w) => w,
-        Err(e) => return Err(early_exit(&plant, "failed", format!("starting the checkpoint writer: {e}"), 1, rt)),
+        Err(e) => return Err(early_exit(&plant, Fail::Failed(format!("starting the checkpoint writer: {e}")), rt)),
     };
     runtime::notify::status("running");
     let mut sink = Recorder { csv, out: out.path(), labels: &labels, config: &config, steps, checkpoints };
@@ -386,11 +424,11 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
     let flushed = sink.checkpoints.finish();
     let outcome = match result {
         Ok(o) => o,
-        Err(e) => return Err(early_exit(&plant, "failed", e, 1, rt)),
+        Err(e) => return Err(early_exit(&plant, Fail::Failed(e), rt)),
     };
     if let Err(e) = flushed {
         // as a failed checkpoint during the run: the run failed, its summary says why
-        return Err(early_exit(&plant, "failed", format!("summary.json checkpoint: {e}"), 1, rt));
+        return Err(early_exit(&plant, Fail::Failed(format!("summary.json checkpoint: {e}")), rt));
     }
     let code: u8 = match outcome.end {
         End::Completed => 0,
@@ -399,8 +437,8 @@ fn real_main(cli: &Cli) -> Result<u8, (u8, String)> {
     };
     let mut summary = PlantSummary::from_outcome(labels.clone(), steps, &plant, &config, &outcome, code as i32);
     summary.rt = rt;
-    write_summary(out.path(), &summary).map_err(|e| (1, e))?;
-    write_histograms(out.path(), &outcome, cli.mode == Mode::Realtime).map_err(|e| (1, e))?;
+    write_summary(out.path(), &summary).map_err(Fail::Failed)?;
+    write_histograms(out.path(), &outcome, cli.mode == Mode::Realtime).map_err(Fail::Failed)?;
     let c = &summary.counters;
     let f = &summary.faults;
     eprintln!(

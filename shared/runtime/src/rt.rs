@@ -18,6 +18,20 @@ use thread_priority::{
     ThreadSchedulePolicy,
 };
 
+/// Why a real-time request could not be checked or carried out.
+#[derive(Debug, thiserror::Error)]
+pub enum RtError {
+    /// A value out of range (bad input), naming its option.
+    #[error("{option}: {message}")]
+    BadValue { option: &'static str, message: String },
+    /// `--strict-rt`, and the system refused requests (each was reported on stderr).
+    #[error("{who}: --strict-rt: {refused} real-time request(s) refused")]
+    StrictRefused { who: String, refused: usize },
+    /// The calling thread's scheduling could not be changed.
+    #[error("{what}: {source}")]
+    Thread { what: &'static str, source: std::io::Error },
+}
+
 /// Real-time options of one process (also in config files as `[rt]` of deploy examples).
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct RtArgs {
@@ -58,23 +72,23 @@ impl RtArgs {
     }
 
     /// Checks the values without touching the system (exit code 2 on error).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), RtError> {
         if let Some(p) = self.fifo_priority {
             if !(1..=99).contains(&p) {
-                return Err(format!("--fifo-priority: {p} must be in 1..=99"));
+                return Err(RtError::BadValue { option: "--fifo-priority", message: format!("{p} must be in 1..=99") });
             }
         }
         if let Some(cpu) = self.cpu {
             let n = core_affinity::get_core_ids().map_or(0, |c| c.len());
             if cpu >= n.max(1) {
-                return Err(format!("--cpu: {cpu} must be < {} (CPUs available to this process)", n.max(1)));
+                return Err(RtError::BadValue { option: "--cpu", message: format!("{cpu} must be < {} (CPUs available to this process)", n.max(1)) });
             }
         }
         Ok(())
     }
 
     /// Applies the requests to the calling thread / process. `Err` only with `--strict-rt`.
-    pub fn apply(&self, who: &str) -> Result<RtReport, String> {
+    pub fn apply(&self, who: &str) -> Result<RtReport, RtError> {
         let mut report = RtReport::default();
         if let Some(cpu) = self.cpu {
             remember_process_cpus();
@@ -86,7 +100,7 @@ impl RtArgs {
             }
         }
         if let Some(p) = self.fifo_priority {
-            let value = p.try_into().map_err(|e| format!("--fifo-priority {p}: {e:?}"))?;
+            let value = p.try_into().map_err(|e| RtError::BadValue { option: "--fifo-priority", message: format!("{p}: {e:?}") })?;
             let result = set_thread_priority_and_policy(
                 thread_native_id(),
                 ThreadPriority::Crossplatform(value),
@@ -111,7 +125,7 @@ impl RtArgs {
             eprintln!("{who}: real-time setup refused: {r}");
         }
         if self.strict_rt && !report.refused.is_empty() {
-            return Err(format!("{who}: --strict-rt: {} real-time request(s) refused", report.refused.len()));
+            return Err(RtError::StrictRefused { who: who.to_string(), refused: report.refused.len() });
         }
         Ok(report)
     }
@@ -132,19 +146,19 @@ fn remember_process_cpus() {
 /// real-time policy, and the process's CPUs from before any pinning. Lowering one's own
 /// priority and widening to the process's own mask need no privilege; a failure is returned
 /// for the caller to report, never fatal.
-pub fn demote_current_thread() -> Result<(), String> {
+pub fn demote_current_thread() -> Result<(), RtError> {
     // SAFETY: plain libc calls on the calling thread (id 0) with valid, initialised arguments.
     unsafe {
         let policy = libc::sched_getscheduler(0);
         if policy == libc::SCHED_FIFO || policy == libc::SCHED_RR {
             let param = libc::sched_param { sched_priority: 0 };
             if libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) != 0 {
-                return Err(format!("back to SCHED_OTHER: {}", std::io::Error::last_os_error()));
+                return Err(RtError::Thread { what: "back to SCHED_OTHER", source: std::io::Error::last_os_error() });
             }
         }
         if let Some(set) = PROCESS_CPUS.get() {
             if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0 {
-                return Err(format!("back to the process's CPUs: {}", std::io::Error::last_os_error()));
+                return Err(RtError::Thread { what: "back to the process's CPUs", source: std::io::Error::last_os_error() });
             }
         }
     }
@@ -154,11 +168,11 @@ pub fn demote_current_thread() -> Result<(), String> {
 /// Lowers the calling thread to nice 19 (SCHED_OTHER): it still runs on a busy machine, but
 /// yields to ordinary threads, whose wake-ups preempt it. For an observer's work that must not
 /// disturb the loop (the recorder's writer). Lowering needs no privilege.
-pub fn lower_current_thread_priority() -> Result<(), String> {
+pub fn lower_current_thread_priority() -> Result<(), RtError> {
     // SAFETY: plain libc calls on the calling thread's own id.
     let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) };
     if rc != 0 {
-        return Err(format!("nice 19: {}", std::io::Error::last_os_error()));
+        return Err(RtError::Thread { what: "nice 19", source: std::io::Error::last_os_error() });
     }
     Ok(())
 }
