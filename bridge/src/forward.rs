@@ -307,7 +307,7 @@ pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>)
     b.link.close();
     // the last checkpoint lands before the final summary, never after it
     if let Err(e) = b.checkpoints.finish() {
-        b.warn_checkpoint(&e);
+        b.warn_checkpoint(&e.to_string());
     }
     if let Some(t) = b.peer_token.take() {
         let _ = t.undeclare().wait();
@@ -578,7 +578,7 @@ impl<R: LocalRole> Bridge<R> {
         let running = Outcome { end: "running", detail: None, exit_code: -1 };
         let text = summary::render(&self.summary(&running, (now - started) as f64 / 1e9));
         if let Err(e) = self.checkpoints.offer(summary::path(&self.s.out), text) {
-            self.warn_checkpoint(&e);
+            self.warn_checkpoint(&e.to_string());
         }
     }
 

@@ -146,8 +146,7 @@ pub fn render(s: &BridgeSummary) -> String {
 }
 
 /// Writes `dir/bridge_summary.json` atomically (temporary file, then rename).
-pub fn write(dir: &Path, s: &BridgeSummary) -> Result<(), String> {
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let path = path(dir);
-    runtime::background::write_atomic(&path, &render(s)).map_err(|e| format!("{}: {e}", path.display()))
+pub fn write(dir: &Path, s: &BridgeSummary) -> Result<(), runtime::files::ReplaceError> {
+    std::fs::create_dir_all(dir).map_err(|source| runtime::files::ReplaceError { path: dir.to_path_buf(), source })?;
+    runtime::files::replace_file(&path(dir), &render(s))
 }

@@ -291,7 +291,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
             runtime::rt::RtError::BadValue { option, message } => ConfigError::new(option, message),
             other => ConfigError::new("--cpu/--fifo-priority", other.to_string()),
         })?;
-        args.faults.validate().map_err(|e| ConfigError::new("--fault", e))?;
+        args.faults.validate().map_err(|e| ConfigError::new(e.option, e.message))?;
         args.runs.validate()?;
         Ok((config, plant_timeout, state_timeout, solve_budget))
     })();

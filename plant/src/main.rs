@@ -222,7 +222,7 @@ fn resolve(cli: &Cli) -> Result<Config, Fail> {
     }
     cli.rt.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
     cli.rt.merged_with(&config.rt.plant).validate().map_err(|e| Fail::BadInput(format!("{e} (with [rt.plant] of the configuration)")))?;
-    cli.faults.validate().map_err(Fail::BadInput)?;
+    cli.faults.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
     cli.runs.validate().map_err(|e| Fail::BadInput(format!("{}: {}", e.field, e.message)))?;
     if let Some(w) = cli.lockstep_watchdog_s {
         check_range("--lockstep-watchdog-s", w, 0.0, 86_400.0)?;
@@ -437,8 +437,8 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     };
     let mut summary = PlantSummary::from_outcome(labels.clone(), steps, &plant, &config, &outcome, code as i32);
     summary.rt = rt;
-    write_summary(out.path(), &summary).map_err(Fail::Failed)?;
-    write_histograms(out.path(), &outcome, cli.mode == Mode::Realtime).map_err(Fail::Failed)?;
+    write_summary(out.path(), &summary).map_err(|e| Fail::Failed(e.to_string()))?;
+    write_histograms(out.path(), &outcome, cli.mode == Mode::Realtime).map_err(|e| Fail::Failed(e.to_string()))?;
     let c = &summary.counters;
     let f = &summary.faults;
     eprintln!(

@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use runtime::files::{replace_file, ReplaceError};
 use serde::Serialize;
 use shared::config::Config;
 use shared::timing::LatencyStats;
@@ -172,31 +173,35 @@ fn final_of(plant: &Plant, config: &Config, seq: u64) -> (f64, [f64; 5], f64) {
     (t, z, position_error(config, t, &z))
 }
 
-/// Writes `text` to `path` atomically (temporary file, then rename).
-pub fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
-    runtime::background::write_atomic(path, text).map_err(|e| format!("{}: {e}", path.display()))
+/// Why summary.json or a histogram file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum SummaryError {
+    #[error(transparent)]
+    Write(#[from] ReplaceError),
+    #[error("summary.json: {0}")]
+    Encode(#[from] serde_json::Error),
 }
 
 /// The text of `summary.json`.
-pub fn summary_json(s: &PlantSummary) -> Result<String, String> {
-    shared::records::json_text(s).map_err(|e| e.to_string())
+pub fn summary_json(s: &PlantSummary) -> Result<String, serde_json::Error> {
+    shared::records::json_text(s)
 }
 
 /// Writes `DIR/summary.json` atomically.
-pub fn write_summary(dir: &Path, s: &PlantSummary) -> Result<(), String> {
-    write_atomic(&dir.join("summary.json"), &summary_json(s)?)
+pub fn write_summary(dir: &Path, s: &PlantSummary) -> Result<(), SummaryError> {
+    Ok(replace_file(&dir.join("summary.json"), &summary_json(s)?)?)
 }
 
 /// Writes `round_trip_us.hist.txt` and `round_trip_us.hgrm` and, in realtime, the same two of
 /// `wakeup_jitter_us` and `period_us` (see `shared::timing` for the two formats).
-pub fn write_histograms(dir: &Path, o: &Outcome, realtime: bool) -> Result<(), String> {
+pub fn write_histograms(dir: &Path, o: &Outcome, realtime: bool) -> Result<(), ReplaceError> {
     let mut figures = vec![("round_trip_us", &o.round_trip)];
     if realtime {
         figures.extend([("wakeup_jitter_us", &o.wakeup_jitter), ("period_us", &o.period)]);
     }
     for (name, rec) in figures {
-        write_atomic(&dir.join(format!("{name}.hist.txt")), &rec.histogram_text(name))?;
-        write_atomic(&dir.join(format!("{name}.hgrm")), &rec.hgrm_text())?;
+        replace_file(&dir.join(format!("{name}.hist.txt")), &rec.histogram_text(name))?;
+        replace_file(&dir.join(format!("{name}.hgrm")), &rec.hgrm_text())?;
     }
     Ok(())
 }

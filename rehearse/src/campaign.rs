@@ -170,16 +170,16 @@ pub fn load(path: &Path) -> Result<(Vec<CaseSpec>, Option<usize>), CampaignError
             Scenario::from_str(f, false).map_err(|_| CampaignError::bad(key("fault"), format!("'{f}' is not a fault scenario (see rehearse --help)")))?;
         }
         if let Some(m) = &c.mode {
-            m.parse::<shared::choice::LoopMode>().map_err(|e| CampaignError::bad(key("mode"), e))?;
+            m.parse::<shared::choice::LoopMode>().map_err(|e| CampaignError::bad(key("mode"), e.to_string()))?;
         }
         if let Some(v) = &c.solver {
-            v.parse::<shared::choice::SolverKind>().map_err(|e| CampaignError::bad(key("solver"), e))?;
+            v.parse::<shared::choice::SolverKind>().map_err(|e| CampaignError::bad(key("solver"), e.to_string()))?;
         }
         if let Some(r) = &c.reference {
-            r.parse::<shared::config::ReferenceKind>().map_err(|e| CampaignError::bad(key("reference"), e))?;
+            r.parse::<shared::config::ReferenceKind>().map_err(|e| CampaignError::bad(key("reference"), e.to_string()))?;
         }
         if let Some(f) = &c.formulation {
-            f.parse::<shared::config::Formulation>().map_err(|e| CampaignError::bad(key("formulation"), e))?;
+            f.parse::<shared::config::Formulation>().map_err(|e| CampaignError::bad(key("formulation"), e.to_string()))?;
         }
         if let Some(p) = &c.config {
             runtime::files::load_config(p).map_err(|e| CampaignError::bad(key("config"), e.to_string()))?;

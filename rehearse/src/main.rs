@@ -148,10 +148,6 @@ fn default_prefix() -> String {
     format!("rh{}x{}", std::process::id(), nanos)
 }
 
-fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
-    runtime::background::write_atomic(path, text).map_err(|e| format!("{}: {e}", path.display()))
-}
-
 pub(crate) fn exit_code_of(s: Option<ExitStatus>) -> Value {
     use std::os::unix::process::ExitStatusExt;
     match s {
@@ -288,7 +284,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     // Both processes read the one resolved configuration (file + overrides), kept with the run.
     let config_path = out.join("config.toml");
     let config_toml = config.to_toml();
-    write_atomic(&config_path, &config_toml).map_err(|e| Fail(1, e))?;
+    runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail(1, e.to_string()))?;
     let s = |v: f64| format!("{v}");
     let mut common: Vec<String> = vec!["--config".into(), config_path.display().to_string()];
     common.extend(["--wait".into(), match cli.wait { Wait::Block => "block", Wait::Spin => "spin" }.into()]);
@@ -506,7 +502,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let traj_text = match merge::concat_csv(&traj_refs, &out.join("trajectory.csv")) {
         Ok(t) => Some(t),
         Err(e) => {
-            problems.push(e);
+            problems.push(e.to_string());
             None
         }
     };
@@ -569,7 +565,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     summary.insert("timing".into(), Value::Object(timing.clone()));
     let write = |name: &str, v: &Map<String, Value>| -> Result<(), Fail> {
         let text = serde_json::to_string_pretty(v).map_err(|e| Fail(1, e.to_string()))? + "\n";
-        write_atomic(&out.join(name), &text).map_err(|e| Fail(1, e))
+        runtime::files::replace_file(&out.join(name), &text).map_err(|e| Fail(1, e.to_string()))
     };
     let verdicts = criteria::judge(&criteria, &Value::Object(summary.clone()), &Value::Object(timing.clone()));
     summary.insert(

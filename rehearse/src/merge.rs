@@ -2,7 +2,7 @@
 //! have had two processes, each with its own directory) into one summary.
 
 use std::fs;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::{json, Map, Value};
 
@@ -64,9 +64,20 @@ fn complete_rows(text: &str) -> Option<(&str, Vec<&str>)> {
     Some((header, rows))
 }
 
+/// Why the controllers' trajectories could not be merged.
+#[derive(Debug, thiserror::Error)]
+pub enum ConcatError {
+    #[error("{}: header differs from the first trajectory's", .0.display())]
+    Header(PathBuf),
+    #[error("no trajectory.csv among {0:?}")]
+    Nothing(Vec<PathBuf>),
+    #[error(transparent)]
+    Write(#[from] runtime::files::ReplaceError),
+}
+
 /// Concatenates the trajectory CSVs of the controller processes (same header; an incomplete
 /// last line of a killed writer is left out) into `out`. Returns the text written.
-pub fn concat_csv(sources: &[&Path], out: &Path) -> Result<String, String> {
+pub fn concat_csv(sources: &[&Path], out: &Path) -> Result<String, ConcatError> {
     let mut header: Option<String> = None;
     let mut text = String::new();
     for src in sources {
@@ -78,7 +89,7 @@ pub fn concat_csv(sources: &[&Path], out: &Path) -> Result<String, String> {
                 text.push_str(h);
                 text.push('\n');
             }
-            Some(h0) if h0 != h => return Err(format!("{}: header differs from the first trajectory's", src.display())),
+            Some(h0) if h0 != h => return Err(ConcatError::Header(src.to_path_buf())),
             Some(_) => {}
         }
         for r in rows {
@@ -87,9 +98,9 @@ pub fn concat_csv(sources: &[&Path], out: &Path) -> Result<String, String> {
         }
     }
     if header.is_none() {
-        return Err(format!("no trajectory.csv among {sources:?}"));
+        return Err(ConcatError::Nothing(sources.iter().map(|p| p.to_path_buf()).collect()));
     }
-    crate::write_atomic(out, &text)?;
+    runtime::files::replace_file(out, &text)?;
     Ok(text)
 }
 

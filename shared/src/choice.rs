@@ -5,6 +5,15 @@
 
 use crate::model::Input;
 
+/// A name that is none of a choice's names.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("'{given}' is not one of {names}")]
+pub struct UnknownChoice {
+    pub given: String,
+    /// The accepted names, comma-separated.
+    pub names: String,
+}
+
 /// An enumerated value with one name per variant.
 pub trait Choice: Copy + PartialEq + Send + Sync + 'static {
     /// Every variant, in the order `--help` lists them.
@@ -14,9 +23,10 @@ pub trait Choice: Copy + PartialEq + Send + Sync + 'static {
     fn name(&self) -> &'static str;
 
     /// The variant called `s`, or an error listing the names.
-    fn parse(s: &str) -> Result<Self, String> {
-        Self::ALL.iter().copied().find(|c| c.name() == s).ok_or_else(|| {
-            format!("'{s}' is not one of {}", Self::ALL.iter().map(|c| c.name()).collect::<Vec<_>>().join(", "))
+    fn parse(s: &str) -> Result<Self, UnknownChoice> {
+        Self::ALL.iter().copied().find(|c| c.name() == s).ok_or_else(|| UnknownChoice {
+            given: s.to_string(),
+            names: Self::ALL.iter().map(|c| c.name()).collect::<Vec<_>>().join(", "),
         })
     }
 }
@@ -54,8 +64,8 @@ macro_rules! named_choice {
         }
 
         impl std::str::FromStr for $ty {
-            type Err = String;
-            fn from_str(s: &str) -> Result<Self, String> {
+            type Err = $crate::choice::UnknownChoice;
+            fn from_str(s: &str) -> Result<Self, $crate::choice::UnknownChoice> {
                 <Self as $crate::choice::Choice>::parse(s)
             }
         }
@@ -165,6 +175,6 @@ mod tests {
 
     #[test]
     fn an_unknown_name_is_refused_with_the_list() {
-        assert_eq!(SolverKind::parse("IPM"), Err("'IPM' is not one of clarabel, clarabel-rebuild, ipm".into()));
+        assert_eq!(SolverKind::parse("IPM").unwrap_err().to_string(), "'IPM' is not one of clarabel, clarabel-rebuild, ipm");
     }
 }

@@ -11,6 +11,8 @@
 
 use std::path::PathBuf;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+
+use crate::files::ReplaceError;
 use std::thread::JoinHandle;
 
 pub use crate::files::write_atomic;
@@ -20,7 +22,7 @@ struct Slot {
     pending: Option<(PathBuf, String)>,
     closed: bool,
     /// The first failed background write.
-    error: Option<String>,
+    error: Option<Arc<ReplaceError>>,
 }
 
 #[derive(Default)]
@@ -33,6 +35,18 @@ impl Shared {
     fn lock(&self) -> MutexGuard<'_, Slot> {
         self.slot.lock().unwrap_or_else(|p| p.into_inner())
     }
+}
+
+/// Why the file writer refused an offer or its last write failed.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum WriterError {
+    /// An earlier background write failed (the first failure, for every later call).
+    #[error(transparent)]
+    Write(Arc<ReplaceError>),
+    #[error("the file writer is finished")]
+    Finished,
+    #[error("the file writer thread panicked")]
+    Panicked,
 }
 
 /// A writer thread for whole-file atomic rewrites.
@@ -63,8 +77,8 @@ impl FileWriter {
                     }
                 };
                 // the I/O happens without the lock: an offer meanwhile only fills the slot
-                if let Err(e) = write_atomic(&job.0, &job.1) {
-                    s.lock().error.get_or_insert_with(|| format!("{}: {e}", job.0.display()));
+                if let Err(e) = crate::files::replace_file(&job.0, &job.1) {
+                    s.lock().error.get_or_insert_with(|| Arc::new(e));
                 }
             }
         })?;
@@ -74,13 +88,13 @@ impl FileWriter {
     /// Hands `text` for `path` to the writer thread; never waits for I/O. `Err` when an
     /// earlier background write failed (the caller treats it as a failed write) or after
     /// [`finish`](Self::finish).
-    pub fn offer(&mut self, path: PathBuf, text: String) -> Result<(), String> {
+    pub fn offer(&mut self, path: PathBuf, text: String) -> Result<(), WriterError> {
         let mut slot = self.shared.lock();
         if let Some(e) = &slot.error {
-            return Err(e.clone());
+            return Err(WriterError::Write(e.clone()));
         }
         if slot.closed {
-            return Err("the file writer is finished".into());
+            return Err(WriterError::Finished);
         }
         if slot.pending.replace((path, text)).is_some() {
             self.superseded += 1;
@@ -91,13 +105,13 @@ impl FileWriter {
     }
 
     /// Writes what is pending, stops the thread; `Err` with the first failure.
-    pub fn finish(&mut self) -> Result<(), String> {
+    pub fn finish(&mut self) -> Result<(), WriterError> {
         self.shared.lock().closed = true;
         self.shared.wake.notify_one();
         if let Some(t) = self.thread.take() {
-            t.join().map_err(|_| "the file writer thread panicked".to_string())?;
+            t.join().map_err(|_| WriterError::Panicked)?;
         }
-        self.shared.lock().error.clone().map_or(Ok(()), Err)
+        self.shared.lock().error.clone().map_or(Ok(()), |e| Err(WriterError::Write(e)))
     }
 }
 
@@ -138,7 +152,7 @@ mod tests {
         let mut w = FileWriter::spawn("test-writer").unwrap();
         w.offer(d.join("no-such-dir").join("summary.json"), "{}".into()).unwrap();
         let e = w.finish().unwrap_err();
-        assert!(e.contains("no-such-dir"), "{e}");
+        assert!(matches!(&e, WriterError::Write(w) if w.path.ends_with("no-such-dir/summary.json")), "{e}");
 
     }
 }

@@ -11,6 +11,14 @@ pub fn choice<T: Choice>() -> impl TypedValueParser<Value = T> {
     PossibleValuesParser::new(T::ALL.iter().map(|c| c.name())).map(|s| T::parse(&s).expect("clap passes only listed names"))
 }
 
+/// An option whose value is refused (bad input, exit 2), naming the option.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{option}: {message}")]
+pub struct BadOption {
+    pub option: &'static str,
+    pub message: String,
+}
+
 /// The end of every binary's `--help` (`after_help`): what each exit code means, the same in
 /// every binary (README, *Exit codes*; docs/faults.md per binary).
 pub const EXIT_CODES: &str = "\

@@ -39,12 +39,13 @@ pub struct FaultArgs {
 }
 
 impl FaultArgs {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::cli::BadOption> {
+        let bad = |message: String| Err(crate::cli::BadOption { option: "--fault-ms", message });
         if !(self.fault_ms.is_finite() && (0.0..=600_000.0).contains(&self.fault_ms)) {
-            return Err(format!("--fault-ms: {} must be in [0, 600000]", self.fault_ms));
+            return bad(format!("{} must be in [0, 600000]", self.fault_ms));
         }
         if matches!(self.fault, Some(FaultKind::Delay | FaultKind::Stall)) && self.fault_ms <= 0.0 {
-            return Err("--fault-ms: must be > 0 for a delay or stall".into());
+            return bad("must be > 0 for a delay or stall".into());
         }
         Ok(())
     }

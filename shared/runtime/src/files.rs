@@ -341,6 +341,20 @@ pub fn write_atomic(path: &Path, text: &str) -> io::Result<()> {
     written
 }
 
+/// A whole-file replacement ([`replace_file`]) that failed, naming the file.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {source}", path.display())]
+pub struct ReplaceError {
+    pub path: PathBuf,
+    pub source: io::Error,
+}
+
+/// [`write_atomic`], with an error that names the file: for summaries, histograms and reports
+/// whose writers report the failure as it is.
+pub fn replace_file(path: &Path, text: &str) -> Result<(), ReplaceError> {
+    write_atomic(path, text).map_err(|source| ReplaceError { path: path.to_path_buf(), source })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -194,9 +194,9 @@ mod tests {
     #[test]
     fn validation_names_the_option_and_bound() {
         let bad = RtArgs { fifo_priority: Some(0), ..Default::default() };
-        assert!(bad.validate().unwrap_err().contains("--fifo-priority"));
+        assert!(bad.validate().unwrap_err().to_string().starts_with("--fifo-priority: 0 "));
         let bad = RtArgs { cpu: Some(10_000), ..Default::default() };
-        assert!(bad.validate().unwrap_err().contains("--cpu"));
+        assert!(bad.validate().unwrap_err().to_string().starts_with("--cpu: 10000 "));
         assert!(RtArgs::default().validate().is_ok());
     }
 
