@@ -424,7 +424,7 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     let flushed = sink.checkpoints.finish();
     let outcome = match result {
         Ok(o) => o,
-        Err(e) => return Err(early_exit(&plant, Fail::Failed(e), rt)),
+        Err(e) => return Err(early_exit(&plant, Fail::Failed(e.to_string()), rt)),
     };
     if let Err(e) = flushed {
         // as a failed checkpoint during the run: the run failed, its summary says why

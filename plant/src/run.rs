@@ -339,16 +339,17 @@ impl<S: RowSink> Loop<'_, S> {
 
     /// Integrates period k with `u`, logs it; offers a checkpoint every
     /// [`CHECKPOINT_PERIODS`] periods.
-    fn finish_period(&mut self, row: StepRow, u: Input) -> Result<(), String> {
+    fn finish_period(&mut self, row: StepRow, u: Input) -> Result<(), LoopError> {
         (self.opts.alive)();
-        self.sink.row(&row).map_err(|e| e.to_string())?;
+        self.sink.row(&row).map_err(LoopError::Log)?;
         self.plant.write(u);
         self.plant.advance();
         self.counters.periods_integrated += 1;
         if !self.plant.state().iter().all(|v| v.is_finite()) {
             // the integrator itself diverged (e.g. an implausible model); nothing after this
             // period would mean anything
-            return Err(format!("the plant's state is not finite after period {}: {:?}", row.seq, self.plant.state().as_slice()));
+            let z = self.plant.state();
+            return Err(LoopError::Diverged { seq: row.seq, state: [z[0], z[1], z[2], z[3], z[4]] });
         }
         if self.counters.periods_integrated.is_multiple_of(CHECKPOINT_PERIODS) {
             let a0 = (self.opts.allocations)();
@@ -357,7 +358,7 @@ impl<S: RowSink> Loop<'_, S> {
             self.faults.in_safe_state_at_end = self.safe;
             let z = self.plant.state();
             let c = Checkpoint { counters: &self.counters, faults: &self.faults, next_seq: row.seq + 1, z: [z[0], z[1], z[2], z[3], z[4]] };
-            let r = self.sink.checkpoint(&c).map_err(|e| format!("summary.json: {e}"));
+            let r = self.sink.checkpoint(&c).map_err(LoopError::Checkpoint);
             self.excluded_allocs += (self.opts.allocations)() - a0;
             r?;
         }
@@ -380,7 +381,7 @@ impl<S: RowSink> Loop<'_, S> {
     /// One piece: it is one period of the loop, read top to bottom in the order the period
     /// happens (publish, wait, judge the answer, apply, integrate, log); that order is the
     /// safety argument.
-    fn serve(&mut self, k: u64, rt_deadline: Option<u64>, jitter_ns: Option<u64>) -> Result<Served, String> {
+    fn serve(&mut self, k: u64, rt_deadline: Option<u64>, jitter_ns: Option<u64>) -> Result<Served, LoopError> {
         // due at k, or scheduled in periods an overrun skipped (not lost to the overrun)
         let fault = self.fault_schedule.fire(k);
         let mut flags = self.base_flags | self.pending_flags;
@@ -409,7 +410,7 @@ impl<S: RowSink> Loop<'_, S> {
         let sent = if fault == Some(FaultKind::Drop) {
             mono_now_ns()
         } else {
-            let sent = self.ep.publish_state(&out).map_err(|e| format!("publishing state {k}: {e}"))?;
+            let sent = self.ep.publish_state(&out).map_err(|source| LoopError::Ipc { what: format!("publishing state {k}"), source })?;
             self.counters.published += 1;
             sent
         };
@@ -420,7 +421,7 @@ impl<S: RowSink> Loop<'_, S> {
             None => sent.saturating_add(self.opts.watchdog.lockstep_timeout.as_nanos() as u64),
         };
         let answer = await_answer(self.ep, self.plant.run_id(), k, deadline, self.opts.u_max, &mut self.counters, self.stop, (self.opts.alive, self.opts.alive_every))
-            .map_err(|e| format!("waiting for torque {k}: {e}"))?;
+            .map_err(|source| LoopError::Ipc { what: format!("waiting for torque {k}"), source })?;
         let now = mono_now_ns();
         let mut row = StepRow {
             seq: k,
@@ -562,7 +563,7 @@ impl<S: RowSink> Loop<'_, S> {
 
     /// Publishes the final sample `seq` and waits up to `wait` for its answer (logged only).
     /// `aborted`: the run ends before its configured last sample (flag `ABORTED`).
-    fn final_sample(&mut self, seq: u64, wait: Duration, aborted: bool) -> Result<(), String> {
+    fn final_sample(&mut self, seq: u64, wait: Duration, aborted: bool) -> Result<(), LoopError> {
         let mut flags = self.base_flags | self.pending_flags | state_flags::FINAL;
         if aborted {
             flags |= state_flags::ABORTED;
@@ -571,11 +572,11 @@ impl<S: RowSink> Loop<'_, S> {
             flags |= state_flags::SAFE_STATE;
         }
         let sample = self.plant.read(seq, flags);
-        let sent = self.ep.publish_state(&sample).map_err(|e| format!("publishing the final state {seq}: {e}"))?;
+        let sent = self.ep.publish_state(&sample).map_err(|source| LoopError::Ipc { what: format!("publishing the final state {seq}"), source })?;
         self.counters.published += 1;
         let deadline = sent.saturating_add(wait.as_nanos() as u64);
         let answer = await_answer(self.ep, self.plant.run_id(), seq, deadline, self.opts.u_max, &mut self.counters, &|| true, (self.opts.alive, self.opts.alive_every))
-            .map_err(|e| format!("waiting for the final torque: {e}"))?;
+            .map_err(|source| LoopError::Ipc { what: "waiting for the final torque".into(), source })?;
         let mut row = StepRow {
             seq,
             t: sample.plant_time_s,
@@ -612,13 +613,30 @@ impl<S: RowSink> Loop<'_, S> {
             }
             _ => {}
         }
-        self.sink.row(&row).map_err(|e| e.to_string())
+        self.sink.row(&row).map_err(LoopError::Log)
     }
+}
+
+/// Why the plant's loop stopped with a failure (exit 1).
+#[derive(Debug, thiserror::Error)]
+pub enum LoopError {
+    /// plant.csv could not take a row.
+    #[error("plant.csv: {0}")]
+    Log(std::io::Error),
+    /// The integrator diverged: nothing after this period would mean anything.
+    #[error("the plant's state is not finite after period {seq}: {state:?}")]
+    Diverged { seq: u64, state: [f64; 5] },
+    /// A summary.json checkpoint could not be handed over or written.
+    #[error("summary.json: {0}")]
+    Checkpoint(std::io::Error),
+    /// The endpoint failed: what the loop was doing, and why.
+    #[error("{what}: {source}")]
+    Ipc { what: String, source: IpcError },
 }
 
 /// Runs the loop until all steps ran, a stop is requested, or the controller is lost.
 /// The controller must already be present (see `PlantEndpoint::wait_for_controller`).
-/// `Err`: an IPC or I/O failure (message says which).
+/// `Err`: an IPC or I/O failure, or a diverged integrator.
 ///
 /// One piece: the schedule (absolute deadlines, skipped periods integrated under hold, the
 /// final sample) is one loop whose per-period decisions depend on the previous period's.
@@ -628,7 +646,7 @@ pub fn run(
     opts: &LoopOptions,
     sink: &mut impl RowSink,
     stop: &dyn Fn() -> bool,
-) -> Result<Outcome, String> {
+) -> Result<Outcome, LoopError> {
     let cap = opts.steps.saturating_sub(opts.first_seq) as usize + 1;
     let period_wall_ns = (plant.period_s() / opts.time_scale * 1e9).round() as u64;
     let mut lp = Loop {
