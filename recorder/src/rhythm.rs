@@ -24,6 +24,9 @@ pub const MIN_LOCKED_PERIOD_NS: u64 = 500_000;
 /// round-trip p99 at about 1.1-1.2x).
 pub const TOO_FAST_POLL_NS: u64 = 10_000_000;
 
+/// A newest state older than this many periods gives no phase (the loop stalled or stopped).
+pub const STALE_PERIODS: u64 = 4;
+
 /// Longest sleep, however slow the loop: bounds how late a signal or a new run is seen.
 pub const MAX_SLEEP_NS: u64 = 100_000_000;
 
@@ -78,11 +81,19 @@ impl Rhythm {
     /// How long to sleep from `now_ns`: when the rhythm is known, to the middle of a period
     /// (half a period after the newest state's stamp, plus whole periods: [`MAX_STRIDE`] - 1
     /// more for a loop faster than [`STRIDE_SPAN_NS`] a period, or the next middle when that
-    /// is past), else `poll_ns`; never more than [`MAX_SLEEP_NS`].
+    /// is past), else `poll_ns` (also when the newest stamp is not on this host's clock or
+    /// older than [`STALE_PERIODS`]); never more than [`MAX_SLEEP_NS`].
     pub fn sleep_ns(&self, now_ns: u64, poll_ns: u64) -> u64 {
+        let fallback = if self.too_fast { TOO_FAST_POLL_NS } else { poll_ns.min(MAX_SLEEP_NS) };
         let (Some(period), Some((_, _, sent))) = (self.period_ns, self.last) else {
-            return if self.too_fast { TOO_FAST_POLL_NS } else { poll_ns.min(MAX_SLEEP_NS) };
+            return fallback;
         };
+        // the phase comes from the sender's stamp, which must be on this host's clock: a stamp
+        // from the future or older than a few periods (a sender with another clock, a stalled
+        // loop) gives no phase, and is polled
+        if sent > now_ns.saturating_add(period) || now_ns - sent.min(now_ns) > STALE_PERIODS * period {
+            return fallback;
+        }
         let stride = stride_of(period);
         let mid = sent.saturating_add(period / 2 + (stride - 1) * period);
         let target = match mid.checked_sub(now_ns) {
@@ -130,10 +141,30 @@ mod tests {
         let late = sent + period / 2 + 300_000;
         let s = r.sleep_ns(late, MS);
         assert_eq!(late + s, sent + period / 2 + period);
-        // a stalled loop: still a middle of its rhythm, several periods on
-        let stalled = sent + 10 * period + 1;
-        let s = r.sleep_ns(stalled, MS);
-        assert!(s <= period && (stalled + s - sent) % period == period / 2, "{s}");
+        // a loop a few periods late: still a middle of its rhythm
+        let late = sent + 3 * period + 1;
+        let s = r.sleep_ns(late, MS);
+        assert!(s <= period && (late + s - sent) % period == period / 2, "{s}");
+        // a stalled loop: polled again until it is back
+        assert_eq!(r.sleep_ns(sent + 10 * period, MS), MS);
+    }
+
+    #[test]
+    fn stamps_on_another_clock_give_no_phase() {
+        // a rig that stamps CLOCK_REALTIME (about 1.8e18 ns) seen by a host whose
+        // CLOCK_MONOTONIC reads about 5e13: a steady rhythm, but no usable phase
+        let mut r = Rhythm::default();
+        let epoch = 1_800_000_000 * 1_000 * MS;
+        for k in 0..4 {
+            r.observe_state(1, k, epoch + k * MS);
+        }
+        assert!(r.period_ns().is_some());
+        assert_eq!(r.sleep_ns(50_000 * 1_000 * MS, MS), MS, "a stamp from the future");
+        let mut r = Rhythm::default();
+        for k in 0..4 {
+            r.observe_state(1, k, 1_000 + k * MS);
+        }
+        assert_eq!(r.sleep_ns(50_000 * 1_000 * MS, MS), MS, "a stamp far in the past");
     }
 
     #[test]
