@@ -17,6 +17,7 @@
 //! outputs are missing); 2 bad input (rejected here, or by a process: exit 2); 128 + signal
 //! when stopped by SIGINT / SIGTERM.
 
+mod args;
 mod campaign;
 mod cli;
 mod criteria;
@@ -46,7 +47,7 @@ use runtime::ipc::IpcConfig;
 use runtime::netns::Host;
 use supervise::{launch, supervise, Crash, Disrupt, Launch, Proc};
 use two_host::{Hosts, Security, CONTROLLER_SIDE, PLANT_SIDE};
-use cli::{resolve, Cli, GainUpdate, StartOrder, Wait};
+use cli::{resolve, Cli, GainUpdate, StartOrder};
 use figures::{draw, TIMING};
 
 /// Failure with an exit code and a message.
@@ -194,27 +195,6 @@ fn push_or_stop(procs: &mut Vec<Proc>, started: Result<Proc, Fail>) -> Result<()
     }
 }
 
-/// Which `--fault` flags each process gets.
-fn fault_flags(cli: &Cli, ms: f64) -> (Vec<String>, Vec<String>) {
-    let flags = |kind: &str| -> Vec<String> {
-        vec![
-            "--fault".into(),
-            kind.into(),
-            "--fault-step".into(),
-            cli.fault_step.to_string(),
-            "--fault-every".into(),
-            cli.fault_every.to_string(),
-            "--fault-ms".into(),
-            format!("{ms}"),
-        ]
-    };
-    match cli.fault.map(|f| f.target()) {
-        Some(Target::Plant(kind)) => (flags(kind), Vec::new()),
-        Some(Target::Controller(kind)) => (Vec::new(), flags(kind)),
-        _ => (Vec::new(), Vec::new()),
-    }
-}
-
 fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let config = resolve(cli)?;
     let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
@@ -285,68 +265,8 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let config_path = out.join("config.toml");
     let config_toml = config.to_toml();
     runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail(1, e.to_string()))?;
-    let s = |v: f64| format!("{v}");
-    let mut common: Vec<String> = vec!["--config".into(), config_path.display().to_string()];
-    common.extend(["--wait".into(), match cli.wait { Wait::Block => "block", Wait::Spin => "spin" }.into()]);
-    common.extend(["--spin-us".into(), cli.spin_us.to_string()]);
-    if cli.mlockall {
-        common.push("--mlockall".into());
-    }
-    if cli.strict_rt {
-        common.push("--strict-rt".into());
-    }
-    let (plant_faults, ctl_faults) = fault_flags(cli, fault_ms);
-    let mut plant_args = common.clone();
-    plant_args.extend(["--prefix".into(), plant_prefix.clone()]);
-    plant_args.extend([
-        "--mode".into(),
-        if realtime { "realtime" } else { "lockstep" }.into(),
-        "--time-scale".into(),
-        s(cli.time_scale),
-        "--mass-scale".into(),
-        s(cli.mass_scale),
-        "--inertia-scale".into(),
-        s(cli.inertia_scale),
-        "--hold".into(),
-        cli.hold.name().into(),
-        "--controller-timeout-s".into(),
-        s(cli.peer_timeout_s),
-        "--lockstep-watchdog-s".into(),
-        s(derived.lockstep_watchdog_s),
-    ]);
-    plant_args.extend(plant_faults);
-    if let Some(cpu) = cli.plant_cpu {
-        plant_args.extend(["--cpu".into(), cpu.to_string()]);
-    }
-    if let Some(p) = cli.fifo_priority {
-        plant_args.extend(["--fifo-priority".into(), p.saturating_add(1).min(99).to_string()]);
-    }
-    let mut ctl_args: Vec<String> = vec!["run".into(), "--prefix".into(), ctl_prefix.clone()];
-    ctl_args.extend(common);
-    ctl_args.extend([
-        "--gain-update".into(),
-        match gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" }.into(),
-        "--plant-timeout-s".into(),
-        s(cli.peer_timeout_s),
-        "--state-timeout-s".into(),
-        s(derived.state_timeout_s),
-    ]);
-    ctl_args.extend(ctl_faults);
-    if let Some(b) = budget_ms {
-        ctl_args.extend(["--solve-budget-ms".into(), s(b)]);
-    }
-    if let Some(l) = &cli.law {
-        ctl_args.extend(["--law".into(), l.name().into()]);
-    }
-    if let Some(sv) = &cli.solver {
-        ctl_args.extend(["--solver".into(), sv.name().into()]);
-    }
-    if let Some(cpu) = cli.controller_cpu {
-        ctl_args.extend(["--cpu".into(), cpu.to_string()]);
-    }
-    if let Some(p) = cli.fifo_priority {
-        ctl_args.extend(["--fifo-priority".into(), p.to_string()]);
-    }
+    let resolved = args::Resolved { config_path: &config_path, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, realtime, gain_update, budget_ms, fault_ms, derived: &derived };
+    let (plant_args, ctl_args) = args::process_args(cli, &resolved);
     let with_out = |args: &[String], dir: &Path| -> Vec<String> {
         let mut a = args.to_vec();
         a.extend(["--out".into(), dir.display().to_string()]);
