@@ -347,7 +347,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
     }
 }
 
-fn report_exit(r: Result<(), String>) -> ExitCode {
+fn report_exit(r: Result<(), bench::BenchError>) -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

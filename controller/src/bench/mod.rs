@@ -36,6 +36,28 @@ use controller::deadline::DeadlineMonitor;
 
 mod transport;
 pub use transport::{echo_peer, uds_echo_peer};
+
+/// Why a benchmark stopped (exit 1).
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("iceoryx2: {0}")]
+    Ipc(#[from] runtime::ipc::IpcError),
+    /// A file, a socket or a process start: what, and why.
+    #[error("{what}: {source}")]
+    Io { what: String, source: std::io::Error },
+    /// A peer process (the echo peer, the recorder) did not appear or stopped answering.
+    #[error("{0}")]
+    Peer(String),
+    #[error(transparent)]
+    Table(#[from] controller::table::TableError),
+}
+
+impl BenchError {
+    fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
+        let what = what.into();
+        move |source| BenchError::Io { what, source }
+    }
+}
 use transport::{recorder_pair, uds_round_trip};
 use lmi::solver::{solve_and_verify, LmiSolver, RawStatus, SolveStatus};
 
@@ -239,11 +261,11 @@ fn machine() -> String {
 }
 
 /// The (t, z) states of a closed-loop run of the paper's scenario (nominal plant).
-fn closed_loop_states(config: &Config) -> Result<Vec<(f64, State)>, String> {
+fn closed_loop_states(config: &Config) -> Result<Vec<(f64, State)>, BenchError> {
     let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
     let mut law = RhcController::new(config, spec, make_solver(SolverKind::Ipm), None);
     let case = PlantCase { mass_scale: 1.0, inertia_scale: 1.0 };
-    let records = simulate_case(config, &mut law, &case, |_| Ok(()), |_, _| {}, None).map_err(|e| e.to_string())?;
+    let records = simulate_case(config, &mut law, &case, |_| Ok(()), |_, _| {}, None).map_err(BenchError::io("the closed-loop run"))?;
     Ok(records.iter().map(|r| (r.t, r.z)).collect())
 }
 
@@ -465,7 +487,7 @@ fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64,
         .collect()
 }
 
-fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -> Result<Allocations, String> {
+fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -> Result<Allocations, BenchError> {
     let mut a = Allocations::default();
     let gains = config.nominal().gains();
     let u = shared::model::Input::new(0.5, -0.2);
@@ -493,7 +515,7 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
         }
     }
     if let Ok(table) = controller::table::EllipsoidTable::build_for_config(config, &spec) {
-        let mut law = controller::table::TableController::new(config, spec, table, true).map_err(|e| e.to_string())?;
+        let mut law = controller::table::TableController::new(config, spec, table, true)?;
         a.offline_law = allocs_per_call(10, 1000, || {
             let (t, z) = next_state();
             std::hint::black_box(ControlLaw::update(&mut law, t, &z));
@@ -526,9 +548,9 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
     });
 
     // Both endpoints in this thread: publish and receive each way.
-    let ipc = IpcConfig::new(prefix).map_err(|e| e.to_string())?;
-    let mut plant = PlantEndpoint::new(&ipc).map_err(|e| e.to_string())?;
-    let mut ctrl = ControllerEndpoint::new(&ipc).map_err(|e| e.to_string())?;
+    let ipc = IpcConfig::new(prefix)?;
+    let mut plant = PlantEndpoint::new(&ipc)?;
+    let mut ctrl = ControllerEndpoint::new(&ipc)?;
     let run = new_run_id();
     let mut seq = 0u64;
     let mut state = StateSample::new(run, 0, 0.0, [0.0; 5], 0);
@@ -562,8 +584,8 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
 
 /// Every measurement of `controller bench`, in order. One piece: the phases share the
 /// closed-loop states and each is a few lines calling its own function.
-pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, String> {
-    std::fs::create_dir_all(&opts.out).map_err(|e| format!("--out {}: {e}", opts.out.display()))?;
+pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, BenchError> {
+    std::fs::create_dir_all(&opts.out).map_err(BenchError::io(format!("--out {}", opts.out.display())))?;
     let say = |line: std::fmt::Arguments| {
         if opts.display != report::progress::Display::Quiet {
             eprintln!("bench: {line}");
@@ -685,9 +707,9 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, St
         ipm_phases_us,
         ipm_kernels_ns,
     };
-    let text = shared::records::json_text(&report).map_err(|e| e.to_string())?;
-    std::fs::write(opts.out.join("bench.json"), text).map_err(|e| format!("bench.json: {e}"))?;
-    std::fs::write(opts.out.join("bench.txt"), table_text(&report)).map_err(|e| format!("bench.txt: {e}"))?;
+    let text = shared::records::json_text(&report).map_err(|e| BenchError::Io { what: "bench.json".into(), source: e.into() })?;
+    std::fs::write(opts.out.join("bench.json"), text).map_err(BenchError::io("bench.json"))?;
+    std::fs::write(opts.out.join("bench.txt"), table_text(&report)).map_err(BenchError::io("bench.txt"))?;
     Ok(report)
 }
 

@@ -12,7 +12,7 @@ use runtime::ipc::{ControllerEndpoint, IpcConfig, PlantEndpoint, WaitMode, WaitR
 use shared::contract::{mono_now_ns, new_run_id, StateSample, TorqueSample};
 use shared::timing::LatencyRecorder;
 
-use super::RoundTrip;
+use super::{BenchError, RoundTrip};
 
 struct ChildGuard(Child);
 
@@ -33,7 +33,7 @@ const TORQUE_BYTES: usize = std::mem::size_of::<TorqueSample>();
 
 /// Starts `recorder` (next to this executable) on `prefix`, recording to a scratch file, and
 /// waits until it has subscribed. None when the binary is not there.
-fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(ChildGuard, PathBuf)>, String> {
+fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(ChildGuard, PathBuf)>, BenchError> {
     let bin = exe.with_file_name("recorder");
     if !bin.is_file() {
         return Ok(None);
@@ -52,12 +52,12 @@ fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(Ch
             .stdin(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
-            .map_err(|e| format!("start recorder: {e}"))?,
+            .map_err(BenchError::io("start recorder"))?,
     );
     let start = Instant::now();
     while !ready.exists() {
         if child.0.try_wait().ok().flatten().is_some() || start.elapsed() > Duration::from_secs(10) {
-            return Err("the recorder did not subscribe within 10 s".into());
+            return Err(BenchError::Peer("the recorder did not subscribe within 10 s".into()));
         }
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -82,7 +82,7 @@ const ORDERS: [[usize; 4]; 4] = [[0, 1, 3, 2], [1, 2, 0, 3], [2, 3, 1, 0], [3, 0
 /// identical configurations land apart (ratio key `..., none`).
 /// `paced`: one round trip per millisecond (a 1 kHz loop) instead of back to back. Without a
 /// recorder binary only the bare row and the floor.
-pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usize, paced: bool, rows: &mut Vec<RoundTrip>, ratios: &mut Vec<(&'static str, f64)>) -> Result<(), String> {
+pub(super) fn recorder_pair(exe: &Path, prefix: &str, wait: &'static str, n: usize, paced: bool, rows: &mut Vec<RoundTrip>, ratios: &mut Vec<(&'static str, f64)>) -> Result<(), BenchError> {
     let kinds = [Attached::None, Attached::Polling, Attached::Listening, Attached::None];
     let mut pooled: Vec<LatencyRecorder> = kinds.iter().map(|_| LatencyRecorder::new(0)).collect();
     let per_round = n.div_ceil(ROUNDS);
@@ -159,7 +159,7 @@ pub(super) enum Attached {
 
 /// One run of `n` round trips (after a warm-up) into `rec`; false (nothing run) when a
 /// recorder is asked for and its binary is not next to `exe`.
-fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, attached: Attached, paced: bool, rec: &mut LatencyRecorder) -> Result<bool, String> {
+fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, attached: Attached, paced: bool, rec: &mut LatencyRecorder) -> Result<bool, BenchError> {
     let extra: &[&str] = if attached == Attached::Listening { &["--listen"] } else { &[] };
     let recorder = match attached != Attached::None {
         true => match start_recorder(exe, prefix, extra)? {
@@ -169,17 +169,17 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
         false => None,
     };
     let mode = if wait == "spin" { WaitMode::SpinThenBlock { spin_us: 1000 } } else { WaitMode::Block };
-    let ipc = IpcConfig::new(prefix).map_err(|e| e.to_string())?.with_wait(mode);
-    let mut plant = PlantEndpoint::new(&ipc).map_err(|e| e.to_string())?;
+    let ipc = IpcConfig::new(prefix)?.with_wait(mode);
+    let mut plant = PlantEndpoint::new(&ipc)?;
     let _child = ChildGuard(
         Command::new(exe)
             .args(["bench-echo", "--prefix", prefix, "--wait", wait])
             .stdin(Stdio::null())
             .spawn()
-            .map_err(|e| format!("start echo peer: {e}"))?,
+            .map_err(BenchError::io("start echo peer"))?,
     );
-    if !plant.wait_for_controller(Duration::from_secs(10)).map_err(|e| e.to_string())? {
-        return Err("echo peer did not appear within 10 s".into());
+    if !plant.wait_for_controller(Duration::from_secs(10))? {
+        return Err(BenchError::Peer("echo peer did not appear within 10 s".into()));
     }
     let run = new_run_id();
     let warmup = 50;
@@ -192,12 +192,12 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
             }
         }
         let state = StateSample::new(run, seq, 0.0, [0.0; 5], 0);
-        let sent = plant.publish_state(&state).map_err(|e| e.to_string())?;
+        let sent = plant.publish_state(&state)?;
         loop {
-            match plant.wait_torque(Duration::from_secs(2)).map_err(|e| e.to_string())? {
+            match plant.wait_torque(Duration::from_secs(2))? {
                 WaitResult::Received(t) if t.answers_seq == seq => break,
                 WaitResult::Received(_) | WaitResult::Interrupted => continue,
-                _ => return Err(format!("echo peer stopped answering at sample {seq}")),
+                _ => return Err(BenchError::Peer(format!("echo peer stopped answering at sample {seq}"))),
             }
         }
         if seq >= warmup as u64 {
@@ -217,16 +217,16 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
 }
 
 /// Zero-work controller for the round-trip figure: answers every state at once.
-pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), String> {
+pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
     let mode = if wait == "spin" { WaitMode::SpinThenBlock { spin_us: 1000 } } else { WaitMode::Block };
-    let ipc = IpcConfig::new(prefix).map_err(|e| e.to_string())?.with_wait(mode);
-    let mut ctrl = ControllerEndpoint::new(&ipc).map_err(|e| e.to_string())?;
+    let ipc = IpcConfig::new(prefix)?.with_wait(mode);
+    let mut ctrl = ControllerEndpoint::new(&ipc)?;
     let run = new_run_id();
     loop {
-        match ctrl.wait_state(Duration::from_secs(5)).map_err(|e| e.to_string())? {
+        match ctrl.wait_state(Duration::from_secs(5))? {
             WaitResult::Received(s) => {
                 let t = TorqueSample::answering(&s, run, [0.0, 0.0], 0);
-                ctrl.publish_torque(&t).map_err(|e| e.to_string())?;
+                ctrl.publish_torque(&t)?;
             }
             WaitResult::Interrupted => continue,
             _ => return Ok(()),
@@ -234,19 +234,19 @@ pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), String> {
     }
 }
 
-pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usize) -> Result<RoundTrip, String> {
+pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usize) -> Result<RoundTrip, BenchError> {
     let _ = std::fs::remove_file(path);
-    let listener = UnixListener::bind(path).map_err(|e| format!("bind {}: {e}", path.display()))?;
+    let listener = UnixListener::bind(path).map_err(BenchError::io(format!("bind {}", path.display())))?;
     let _child = ChildGuard(
         Command::new(exe)
             .args(["bench-uds-echo", "--path", path.to_str().unwrap_or_default(), "--wait", wait])
             .stdin(Stdio::null())
             .spawn()
-            .map_err(|e| format!("start UDS echo peer: {e}"))?,
+            .map_err(BenchError::io("start UDS echo peer"))?,
     );
-    let (mut stream, _) = listener.accept().map_err(|e| e.to_string())?;
+    let (mut stream, _) = listener.accept().map_err(BenchError::io("accept the UDS echo peer"))?;
     let spin = wait == "spin";
-    stream.set_nonblocking(spin).map_err(|e| e.to_string())?;
+    stream.set_nonblocking(spin).map_err(BenchError::io("set_nonblocking"))?;
     let out = [0u8; STATE_BYTES];
     let mut back = [0u8; TORQUE_BYTES];
     let mut rec = LatencyRecorder::new(0);
@@ -264,35 +264,35 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     Ok(stats_row("unix-stream", wait, (STATE_BYTES, TORQUE_BYTES), &rec))
 }
 
-fn write_all_spin(s: &mut UnixStream, buf: &[u8]) -> Result<(), String> {
+fn write_all_spin(s: &mut UnixStream, buf: &[u8]) -> Result<(), BenchError> {
     let mut done = 0;
     while done < buf.len() {
         match s.write(&buf[done..]) {
             Ok(k) => done += k,
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
-            Err(e) => return Err(e.to_string()),
+            Err(e) => return Err(BenchError::Io { what: "the UDS round trip".into(), source: e }),
         }
     }
     Ok(())
 }
 
-fn read_exact_spin(s: &mut UnixStream, buf: &mut [u8]) -> Result<(), String> {
+fn read_exact_spin(s: &mut UnixStream, buf: &mut [u8]) -> Result<(), BenchError> {
     let mut done = 0;
     while done < buf.len() {
         match s.read(&mut buf[done..]) {
-            Ok(0) => return Err("peer closed".into()),
+            Ok(0) => return Err(BenchError::Peer("the UDS echo peer closed".into())),
             Ok(k) => done += k,
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
-            Err(e) => return Err(e.to_string()),
+            Err(e) => return Err(BenchError::Io { what: "the UDS round trip".into(), source: e }),
         }
     }
     Ok(())
 }
 
 /// The UDS baseline's peer: reads a state-sized message, answers a torque-sized one.
-pub fn uds_echo_peer(path: &Path, wait: &str) -> Result<(), String> {
-    let mut stream = UnixStream::connect(path).map_err(|e| format!("connect {}: {e}", path.display()))?;
-    stream.set_nonblocking(wait == "spin").map_err(|e| e.to_string())?;
+pub fn uds_echo_peer(path: &Path, wait: &str) -> Result<(), BenchError> {
+    let mut stream = UnixStream::connect(path).map_err(BenchError::io(format!("connect {}", path.display())))?;
+    stream.set_nonblocking(wait == "spin").map_err(BenchError::io("set_nonblocking"))?;
     let mut inbuf = [0u8; STATE_BYTES];
     let outbuf = [0u8; TORQUE_BYTES];
     loop {
