@@ -195,6 +195,11 @@ fn push_or_stop(procs: &mut Vec<Proc>, started: Result<Proc, Fail>) -> Result<()
     }
 }
 
+/// One rehearsal from the command line to its exit code: set up (validate, claim --out,
+/// certificates, command lines), start, supervise, merge and report. Still one piece because
+/// the set-up's locals (prefixes, directories, host wrappers, spawn closures) are what the start,
+/// the crash scenarios and the merge use; the pure parts live beside it (`args`, `summary`,
+/// `screen`, `figures`), and a struct for the resolved set-up would be the next split.
 fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let config = resolve(cli)?;
     let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
