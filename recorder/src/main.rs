@@ -62,17 +62,17 @@ struct Cli {
     /// Close a chunk and flush the file at least this often, ms: what a SIGKILL can lose.
     #[arg(long, default_value_t = 100)]
     flush_ms: u64,
-    /// Look for samples every N ms while the loop's rhythm is unknown (before the loop, after
-    /// a restart); once it is known, in the middle of a period, where the loop is idle (every
-    /// period, or every 2nd or 3rd of a loop faster than 3 ms); every 10 ms for a stream
-    /// faster than 2 kHz, which a 4-sample buffer cannot keep whole anyway. The loop's
-    /// publishes then ring no socket of ours and wake nothing of the recorder
-    /// (docs/recording.md, measured). log_time is up to a few periods (or N ms) after the
-    /// arrival; lost samples show as sequence gaps.
+    /// A paced (realtime) loop is not woken on: the recorder looks for samples every N ms
+    /// while the loop's rhythm is unknown, then in the middle of a period, where the loop is
+    /// idle (every period, or every 2nd or 3rd of a loop faster than 3 ms); every 10 ms for a
+    /// stream faster than 2 kHz, which a 4-sample buffer cannot keep whole anyway. The loop's
+    /// publishes then wake nothing of the recorder (docs/recording.md, measured); log_time is
+    /// up to a few periods after the arrival. A lockstep loop (and any loop before its first
+    /// state) is followed on its doorbells, sample by sample.
     #[arg(long, value_name = "N", default_value_t = 1, conflicts_with = "listen")]
     poll_ms: u64,
-    /// Wake on the loop's doorbells instead of polling: log_time is the arrival time and no
-    /// stream is too fast, but every publish of the loop rings one more socket and wakes the
+    /// Wake on the loop's doorbells for a paced loop too: log_time is the arrival time and
+    /// bursts are followed, but every publish of the loop rings one more socket and wakes the
     /// recorder at the moment the loop's peer wakes (on 2 cores the loop's round-trip p99 about
     /// 2-3x, docs/recording.md).
     #[arg(long)]
@@ -178,11 +178,9 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     if !(1..=1000).contains(&cli.poll_ms) {
         return Err(Fail::BadInput(format!("--poll-ms: {} must be in [1, 1000]", cli.poll_ms)));
     }
-    let mut endpoint = match cli.listen {
-        true => ObserverEndpoint::new(&ipc),
-        false => ObserverEndpoint::polling(&ipc),
-    }
-    .map_err(Fail::Ipc)?;
+    // listening until the first state says the loop is paced (realtime): a lockstep loop runs
+    // as fast as its law, has no timing to disturb, and is followed sample by sample
+    let mut endpoint = ObserverEndpoint::new(&ipc).map_err(Fail::Ipc)?;
     let names = endpoint.names().clone();
     let file = match &cli.out {
         Some(path) => {
@@ -217,15 +215,17 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         }
         // listening: the timeout only bounds how late a signal or the end is seen; polling:
         // the loop's idle half-period once its rhythm is known (recorder::rhythm)
-        let wait = match cli.listen {
+        let wait = match endpoint.is_listening() {
             true => Duration::from_millis(50),
             false => Duration::from_nanos(rhythm.sleep_ns(mono_now_ns(), cli.poll_ms * 1_000_000)),
         };
+        let mut paced = None;
         let mut sink = |o: Observed, recv_ns: u64| {
             finals.observe(&o);
             if let Observed::State(s) = &o {
+                paced = Some(!s.has(state_flags::LOCKSTEP));
                 rhythm.observe_state(s.plant_run_id, s.seq, s.send_mono_ns);
-                if !cli.listen && !told_runs.contains(&s.plant_run_id) {
+                if paced == Some(true) && !cli.listen && !told_runs.contains(&s.plant_run_id) {
                     let run = shared::records::RunIdHex(s.plant_run_id);
                     if let Some(p) = rhythm.period_ns() {
                         told_runs.push(s.plant_run_id);
@@ -241,6 +241,9 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         match endpoint.wait(wait, &mut sink) {
             Ok(_) | Err(IpcError::Interrupted) => {}
             Err(e) => return Err(Fail::Ipc(e)),
+        }
+        if let Some(paced) = paced {
+            endpoint.set_listening(cli.listen || !paced).map_err(Fail::Ipc)?;
         }
         if (cli.exit_after_final && finals.answered) || until.is_some_and(|u| mono_now_ns() >= u) {
             break End::Done;

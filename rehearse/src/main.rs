@@ -50,15 +50,37 @@ use two_host::{Hosts, Security, CONTROLLER_SIDE, PLANT_SIDE};
 use cli::{resolve, Cli, GainUpdate, StartOrder};
 use figures::{draw, TIMING};
 
-/// Failure with an exit code and a message.
-struct Fail(u8, String);
+/// Why a rehearsal stopped early; [`Fail::code`] is the one mapping to exit codes (listed in
+/// `--help`).
+#[derive(Debug, thiserror::Error)]
+enum Fail {
+    /// An option, the configuration, a file or --out (exit 2).
+    #[error("{0}")]
+    BadInput(String),
+    /// A missing binary, I/O, a process that could not start (exit 1).
+    #[error("{0}")]
+    Failed(String),
+    /// A process ended before it began its work: its own exit code is passed on.
+    #[error("{message}")]
+    Passed { code: u8, message: String },
+}
+
+impl Fail {
+    fn code(&self) -> u8 {
+        match self {
+            Fail::BadInput(_) => 2,
+            Fail::Failed(_) => 1,
+            Fail::Passed { code, .. } => *code,
+        }
+    }
+}
 
 /// Exit code of a run whose processes succeeded but whose `--criteria` did not all hold (also
 /// passed on when the controller's `--on-outside-design exit` ended it: a check failed).
 pub(crate) const EXIT_CRITERIA_FAILED: u8 = 5;
 
 fn bad(msg: impl Into<String>) -> Fail {
-    Fail(2, msg.into())
+    Fail::BadInput(msg.into())
 }
 
 fn range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
@@ -77,8 +99,8 @@ fn range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
 /// With `bridge`, also the Zenoh bridge (its own build: it needs the `zenoh` feature, which the
 /// default build leaves out).
 fn locate_binaries(bridge: bool, recorder: bool) -> Result<(PathBuf, PathBuf, Option<PathBuf>), Fail> {
-    let exe = std::env::current_exe().map_err(|e| Fail(1, format!("cannot locate this executable: {e}")))?;
-    let dir = exe.parent().ok_or_else(|| Fail(1, "executable has no parent directory".into()))?.to_path_buf();
+    let exe = std::env::current_exe().map_err(|e| Fail::Failed(format!("cannot locate this executable: {e}")))?;
+    let dir = exe.parent().ok_or_else(|| Fail::Failed("executable has no parent directory".into()))?.to_path_buf();
     let run_by_cargo = std::env::var_os("CARGO_PKG_NAME").is_some_and(|n| n == env!("CARGO_PKG_NAME"));
     if let (true, Some(cargo), Some(manifest)) = (run_by_cargo, std::env::var_os("CARGO"), std::env::var_os("CARGO_MANIFEST_DIR")) {
         let profile = dir.file_name().and_then(|n| n.to_str()).unwrap_or("debug").to_string();
@@ -107,10 +129,10 @@ fn locate_binaries(bridge: bool, recorder: bool) -> Result<(PathBuf, PathBuf, Op
         for (what, mut cmd) in builds {
             eprintln!("rehearse: building {what} ({profile})");
             // cargo's output only matters when the build fails (warnings would crowd the report)
-            let out = cmd.output().map_err(|e| Fail(1, format!("running cargo build: {e}")))?;
+            let out = cmd.output().map_err(|e| Fail::Failed(format!("running cargo build: {e}")))?;
             if !out.status.success() {
                 eprint!("{}", String::from_utf8_lossy(&out.stderr));
-                return Err(Fail(1, format!("cargo build of {what} failed ({})", out.status)));
+                return Err(Fail::Failed(format!("cargo build of {what} failed ({})", out.status)));
             }
         }
     }
@@ -119,9 +141,7 @@ fn locate_binaries(bridge: bool, recorder: bool) -> Result<(PathBuf, PathBuf, Op
         if p.is_file() {
             Ok(p)
         } else {
-            Err(Fail(
-                1,
-                format!(
+            Err(Fail::Failed(format!(
                     "the {name} binary is missing at {} (build it with `cargo build --release --bin {name}`, or run `cargo run --release --bin rehearse`)",
                     p.display()
                 ),
@@ -133,9 +153,7 @@ fn locate_binaries(bridge: bool, recorder: bool) -> Result<(PathBuf, PathBuf, Op
         true => {
             let p = dir.join("bridge");
             if !p.is_file() {
-                return Err(Fail(
-                    1,
-                    format!("--two-host: the bridge binary is missing at {} (build it with `cargo build --release -p bridge --features zenoh`)", p.display()),
+                return Err(Fail::Failed(format!("--two-host: the bridge binary is missing at {} (build it with `cargo build --release -p bridge --features zenoh`)", p.display()),
                 ));
             }
             Some(p)
@@ -169,9 +187,9 @@ fn main() -> ExitCode {
     }
     match rehearse(&cli) {
         Ok(code) => ExitCode::from(code),
-        Err(Fail(code, msg)) => {
-            eprintln!("rehearse: {msg}");
-            ExitCode::from(code)
+        Err(fail) => {
+            eprintln!("rehearse: {fail}");
+            ExitCode::from(fail.code())
         }
     }
 }
@@ -213,7 +231,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let (controller_bin, plant_bin, bridge_bin) = locate_binaries(cli.two_host.is_some(), cli.record.is_some())?;
     let recorder_bin = controller_bin.with_file_name("recorder");
     if cli.record.is_some() && !recorder_bin.is_file() {
-        return Err(Fail(1, format!("--record: the recorder binary is missing at {} (build it with `cargo build --release -p recorder`)", recorder_bin.display())));
+        return Err(Fail::Failed(format!("--record: the recorder binary is missing at {} (build it with `cargo build --release -p recorder`)", recorder_bin.display())));
     }
     let prefix = cli.prefix.clone().unwrap_or_else(default_prefix);
     // two hosts: each half on its own prefix, so nothing crosses by shared memory
@@ -264,12 +282,12 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let (plant_dir2, ctl_dir2) = (out.join("plant.2"), out.join("controller.2"));
     let (bridge_a_dir, bridge_b_dir, bridge_a_dir2) = (out.join(PLANT_SIDE), out.join(CONTROLLER_SIDE), out.join(format!("{PLANT_SIDE}.2")));
     for d in [&plant_dir, &ctl_dir] {
-        fs::create_dir_all(d).map_err(|e| Fail(1, format!("--out {}: {e}", d.display())))?;
+        fs::create_dir_all(d).map_err(|e| Fail::Failed(format!("--out {}: {e}", d.display())))?;
     }
     // Both processes read the one resolved configuration (file + overrides), kept with the run.
     let config_path = out.join("config.toml");
     let config_toml = config.to_toml();
-    runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail(1, e.to_string()))?;
+    runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail::Failed(e.to_string()))?;
     let resolved = args::Resolved { config_path: &config_path, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, realtime, gain_update, budget_ms, fault_ms, derived: &derived };
     let (plant_args, ctl_args) = args::process_args(cli, &resolved);
     let with_out = |args: &[String], dir: &Path| -> Vec<String> {
@@ -489,8 +507,8 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
     summary.insert("timing".into(), Value::Object(timing.clone()));
     let write = |name: &str, v: &Map<String, Value>| -> Result<(), Fail> {
-        let text = serde_json::to_string_pretty(v).map_err(|e| Fail(1, e.to_string()))? + "\n";
-        runtime::files::replace_file(&out.join(name), &text).map_err(|e| Fail(1, e.to_string()))
+        let text = serde_json::to_string_pretty(v).map_err(|e| Fail::Failed(e.to_string()))? + "\n";
+        runtime::files::replace_file(&out.join(name), &text).map_err(|e| Fail::Failed(e.to_string()))
     };
     let verdicts = criteria::judge(&criteria, &Value::Object(summary.clone()), &Value::Object(timing.clone()));
     summary.insert(

@@ -56,12 +56,12 @@ impl Recorder {
         while !ready.exists() {
             if let Ok(Some(s)) = proc.child.try_wait() {
                 let code = s.code().map_or(1, |c| c.clamp(1, 255) as u8);
-                return Err(Fail(code, format!("--record {}: the recorder exited with {s} before recording (see {})", spec.file.display(), spec.out.join("stderr.log").display())));
+                return Err(Fail::Passed { code, message: format!("--record {}: the recorder exited with {s} before recording (see {})", spec.file.display(), spec.out.join("stderr.log").display()) });
             }
             if started.elapsed() > READY_TIMEOUT || runtime::signals::stop_requested() {
                 signal(&proc, libc::SIGKILL);
                 let _ = proc.child.wait();
-                return Err(Fail(1, format!("--record {}: the recorder did not subscribe within {READY_TIMEOUT:?}", spec.file.display())));
+                return Err(Fail::Failed(format!("--record {}: the recorder did not subscribe within {READY_TIMEOUT:?}", spec.file.display())));
             }
             std::thread::sleep(Duration::from_millis(10));
         }

@@ -89,10 +89,10 @@ pub struct Launch<'a> {
 /// `out/stderr.log` and echoed.
 pub fn launch(l: &Launch<'_>) -> Result<Proc, Fail> {
     let Launch { role, instance, wrapper, program, args, out, service } = *l;
-    fs::create_dir_all(out).map_err(|e| Fail(1, format!("--out {}: {e}", out.display())))?;
+    fs::create_dir_all(out).map_err(|e| Fail::Failed(format!("--out {}: {e}", out.display())))?;
     let log_path = out.join("stderr.log");
-    let log = fs::File::create(&log_path).map_err(|e| Fail(1, format!("{}: {e}", log_path.display())))?;
-    let log2 = log.try_clone().map_err(|e| Fail(1, format!("{}: {e}", log_path.display())))?;
+    let log = fs::File::create(&log_path).map_err(|e| Fail::Failed(format!("{}: {e}", log_path.display())))?;
+    let log2 = log.try_clone().map_err(|e| Fail::Failed(format!("{}: {e}", log_path.display())))?;
     let mut cmd = match wrapper.split_first() {
         Some((w, rest)) => {
             let mut c = Command::new(w);
@@ -112,7 +112,7 @@ pub fn launch(l: &Launch<'_>) -> Result<Proc, Fail> {
             Ok(())
         });
     }
-    let mut child = cmd.spawn().map_err(|e| Fail(1, format!("starting {}: {e}", program.display())))?;
+    let mut child = cmd.spawn().map_err(|e| Fail::Failed(format!("starting {}: {e}", program.display())))?;
     let mut copiers = Vec::new();
     if let Some(o) = child.stdout.take() {
         copiers.push(copy_lines(o, log2, true));
@@ -354,7 +354,7 @@ pub fn supervise(procs: &mut Vec<Proc>, grace: Duration, crash: Option<Crash<'_>
                                     r.restart_mono_ns = Some(mono_now_ns());
                                 }
                             }
-                            Err(Fail(_, e)) => {
+                            Err(e) => {
                                 eprintln!("rehearse: restarting the {victim}: {e}");
                                 if let Some(r) = report.as_mut() {
                                     r.note = Some(format!("restart failed: {e}"));

@@ -51,7 +51,7 @@ fn free_loopback_port() -> Result<u16, Fail> {
     TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map(|a| a.port())
-        .map_err(|e| Fail(1, format!("--two-host loopback: no free TCP port on 127.0.0.1: {e}")))
+        .map_err(|e| Fail::Failed(format!("--two-host loopback: no free TCP port on 127.0.0.1: {e}")))
 }
 
 impl Hosts {
@@ -120,9 +120,9 @@ impl Security {
             .args(["gen-certs", "--name", name, "--days", "2", "--ca-days", "2", "--out"])
             .arg(dir)
             .output()
-            .map_err(|e| Fail(1, format!("running {} gen-certs: {e}", bridge.display())))?;
+            .map_err(|e| Fail::Failed(format!("running {} gen-certs: {e}", bridge.display())))?;
         if !out.status.success() {
-            return Err(Fail(1, format!("bridge gen-certs --out {} failed ({}): {}", dir.display(), out.status, String::from_utf8_lossy(&out.stderr).trim())));
+            return Err(Fail::Failed(format!("bridge gen-certs --out {} failed ({}): {}", dir.display(), out.status, String::from_utf8_lossy(&out.stderr).trim())));
         }
         Ok(Security::Tls { dir: dir.to_path_buf(), name: name.to_string() })
     }

@@ -91,6 +91,28 @@ impl ObserverEndpoint {
         })
     }
 
+    /// Whether the loop's doorbells wake this observer.
+    pub fn is_listening(&self) -> bool {
+        self.listeners.is_some()
+    }
+
+    /// Starts (creates the two listeners) or stops (drops them) waking on the loop's
+    /// doorbells; [`ObserverEndpoint::wait`] then waits on them, or sleeps its timeout.
+    pub fn set_listening(&mut self, on: bool) -> Result<(), IpcError> {
+        match (on, self.listeners.is_some()) {
+            (true, false) => {
+                let names = &self.names;
+                self.listeners = Some((
+                    self._state_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.state_ready, e))?,
+                    self._torque_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.torque_ready, e))?,
+                ));
+            }
+            (false, true) => self.listeners = None,
+            _ => {}
+        }
+        Ok(())
+    }
+
     /// The service names in use.
     pub fn names(&self) -> &ServiceNames {
         &self.names
