@@ -37,7 +37,8 @@ pub enum Observed {
 pub struct ObserverEndpoint {
     state_sub: Subscriber<Svc, StateSample, ()>,
     torque_sub: Subscriber<Svc, TorqueSample, ()>,
-    /// None when polling ([`ObserverEndpoint::polling`]): then no doorbell rings for us.
+    /// None when not listening ([`ObserverEndpoint::set_listening`]): then no doorbell rings
+    /// for us, and [`ObserverEndpoint::wait`] sleeps its timeout.
     listeners: Option<(Listener<Svc>, Listener<Svc>)>,
     state_service: pubsub_factory::PortFactory<Svc, StateSample, ()>,
     torque_service: pubsub_factory::PortFactory<Svc, TorqueSample, ()>,
@@ -49,16 +50,10 @@ pub struct ObserverEndpoint {
 
 impl ObserverEndpoint {
     /// Creates the node `labmate-observer`, opens (or creates) the four services with the
-    /// contract's settings and the observer's two subscribers and two listeners.
+    /// contract's settings and the observer's two subscribers and two listeners
+    /// ([`ObserverEndpoint::set_listening`] drops and recreates the listeners).
     pub fn new(cfg: &IpcConfig) -> Result<Self, IpcError> {
         Self::open(cfg, true)
-    }
-
-    /// As [`ObserverEndpoint::new`] without the listeners: [`ObserverEndpoint::wait`] then
-    /// sleeps its timeout and takes what is pending, so the loop's publishes ring no socket of
-    /// ours and never wake us. Samples beyond the subscriber buffer per timeout are lost.
-    pub fn polling(cfg: &IpcConfig) -> Result<Self, IpcError> {
-        Self::open(cfg, false)
     }
 
     fn open(cfg: &IpcConfig, listen: bool) -> Result<Self, IpcError> {
