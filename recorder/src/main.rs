@@ -204,6 +204,8 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     let mut rhythm = Rhythm::default();
     // plant runs whose rhythm was caught or found too fast (logged once each)
     let mut told_runs: Vec<u64> = Vec::new();
+    // (plant run, paced): the newest plant run and whether it is realtime (not LOCKSTEP)
+    let mut mode: Option<(u64, bool)> = None;
     // this thread only copies samples out of shared memory and stamps them (a few us per
     // wake-up); encoding and writing happen on the writer thread, at low priority
     let end = loop {
@@ -219,17 +221,23 @@ fn run(cli: &Cli) -> Result<End, Fail> {
             true => Duration::from_millis(50),
             false => Duration::from_nanos(rhythm.sleep_ns(mono_now_ns(), cli.poll_ms * 1_000_000)),
         };
-        let mut paced = None;
         let mut sink = |o: Observed, recv_ns: u64| {
             finals.observe(&o);
             if let Observed::State(s) = &o {
-                paced = Some(!s.has(state_flags::LOCKSTEP));
+                // a plant's mode is fixed for its run: decided at its first state, so a sender
+                // that flips LOCKSTEP sample by sample cannot make us recreate listeners each time
+                if mode.is_none_or(|(run, _)| run != s.plant_run_id) {
+                    mode = Some((s.plant_run_id, !s.has(state_flags::LOCKSTEP)));
+                }
                 rhythm.observe_state(s.plant_run_id, s.seq, s.send_mono_ns);
-                if paced == Some(true) && !cli.listen && !told_runs.contains(&s.plant_run_id) {
+                if mode.is_some_and(|(_, paced)| paced) && !cli.listen && !told_runs.contains(&s.plant_run_id) {
                     let run = shared::records::RunIdHex(s.plant_run_id);
                     if let Some(p) = rhythm.period_ns() {
                         told_runs.push(s.plant_run_id);
-                        eprintln!("recorder: plant run {run}: period {:.3} ms, looking in the middle of every {}. period", p as f64 / 1e6, recorder::rhythm::stride_of(p));
+                        match rhythm.phase_usable(mono_now_ns()) {
+                            true => eprintln!("recorder: plant run {run}: period {:.3} ms, looking in the middle of every {}. period", p as f64 / 1e6, recorder::rhythm::stride_of(p)),
+                            false => eprintln!("recorder: plant run {run}: period {:.3} ms, but its stamps are not on this host's clock: looking every {} ms", p as f64 / 1e6, cli.poll_ms),
+                        }
                     } else if rhythm.too_fast() {
                         told_runs.push(s.plant_run_id);
                         eprintln!("recorder: plant run {run}: faster than 2 kHz, more than a 4-sample buffer keeps; looking every 10 ms, the recording has gaps (--listen follows such a stream more closely, at a cost to the loop)");
@@ -242,7 +250,7 @@ fn run(cli: &Cli) -> Result<End, Fail> {
             Ok(_) | Err(IpcError::Interrupted) => {}
             Err(e) => return Err(Fail::Ipc(e)),
         }
-        if let Some(paced) = paced {
+        if let Some((_, paced)) = mode {
             endpoint.set_listening(cli.listen || !paced).map_err(Fail::Ipc)?;
         }
         if (cli.exit_after_final && finals.answered) || until.is_some_and(|u| mono_now_ns() >= u) {

@@ -73,6 +73,16 @@ impl Rhythm {
         self.period_ns
     }
 
+    /// Whether the rhythm is known and the newest state's stamp gives its phase at `now_ns`.
+    /// The stamp must be on this host's clock: one from the future or older than
+    /// [`STALE_PERIODS`] periods (a sender with another clock, a stalled loop) gives none.
+    pub fn phase_usable(&self, now_ns: u64) -> bool {
+        match (self.period_ns, self.last) {
+            (Some(period), Some((_, _, sent))) => sent <= now_ns.saturating_add(period) && now_ns.saturating_sub(sent) <= STALE_PERIODS * period,
+            _ => false,
+        }
+    }
+
     /// The newest two intervals were both shorter than [`MIN_LOCKED_PERIOD_NS`].
     pub fn too_fast(&self) -> bool {
         self.too_fast
@@ -88,10 +98,7 @@ impl Rhythm {
         let (Some(period), Some((_, _, sent))) = (self.period_ns, self.last) else {
             return fallback;
         };
-        // the phase comes from the sender's stamp, which must be on this host's clock: a stamp
-        // from the future or older than a few periods (a sender with another clock, a stalled
-        // loop) gives no phase, and is polled
-        if sent > now_ns.saturating_add(period) || now_ns - sent.min(now_ns) > STALE_PERIODS * period {
+        if !self.phase_usable(now_ns) {
             return fallback;
         }
         let stride = stride_of(period);
@@ -160,6 +167,7 @@ mod tests {
         }
         assert!(r.period_ns().is_some());
         assert_eq!(r.sleep_ns(50_000 * 1_000 * MS, MS), MS, "a stamp from the future");
+        assert!(!r.phase_usable(50_000 * 1_000 * MS));
         let mut r = Rhythm::default();
         for k in 0..4 {
             r.observe_state(1, k, 1_000 + k * MS);
