@@ -113,9 +113,13 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     let dir = TempDir::new("rec");
     let prefix = unique_prefix("rec");
     let file = dir.join("loop.mcap");
+    // clarabel (about 90 ms a step here), not the IPM: the recorder must then be held off for
+    // four steps, about 0.4 s, before its 4-sample buffer overflows. With the IPM's 1 ms steps
+    // a recorder descheduled for 4-5 ms on a loaded machine lost a state now and then (a
+    // lockstep loop does not wait for observers), and 201/201 was luck.
     let out = run("rehearse", {
-        let mut c = rehearse_cmd(&dir.join("run"), &prefix, &["--record"]);
-        c.arg(&file);
+        let mut c = command("rehearse");
+        c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
         c
     });
     expect_success("rehearse --record", &out);
@@ -173,7 +177,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     // replay: same build, same solver, tolerance 0: bit for bit
     let config = dir.join("run/config.toml");
     let config = config.to_str().unwrap();
-    let (o, r) = replay(&file, &["--config", config, "--solver", "ipm"], &dir.join("same.json"));
+    let (o, r) = replay(&file, &["--config", config, "--solver", "clarabel"], &dir.join("same.json"));
     expect_success("replay (same solver)", &o);
     assert_eq!((r["compared"].as_u64(), r["differing"].as_u64(), r["max_abs_du"].as_f64()), (Some(200), Some(0), Some(0.0)), "{r}");
     assert_eq!(r["schema_version"], 2, "{r}");
