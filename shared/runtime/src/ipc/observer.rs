@@ -42,8 +42,8 @@ pub struct ObserverEndpoint {
     listeners: Option<(Listener<Svc>, Listener<Svc>)>,
     state_service: pubsub_factory::PortFactory<Svc, StateSample, ()>,
     torque_service: pubsub_factory::PortFactory<Svc, TorqueSample, ()>,
-    _state_ready: event_factory::PortFactory<Svc>,
-    _torque_ready: event_factory::PortFactory<Svc>,
+    state_ready: event_factory::PortFactory<Svc>,
+    torque_ready: event_factory::PortFactory<Svc>,
     _node: Node<Svc>,
     names: ServiceNames,
 }
@@ -53,10 +53,6 @@ impl ObserverEndpoint {
     /// contract's settings and the observer's two subscribers and two listeners
     /// ([`ObserverEndpoint::set_listening`] drops and recreates the listeners).
     pub fn new(cfg: &IpcConfig) -> Result<Self, IpcError> {
-        Self::open(cfg, true)
-    }
-
-    fn open(cfg: &IpcConfig, listen: bool) -> Result<Self, IpcError> {
         let (names, config) = prepare_domain(cfg)?;
         let node = create_node(&config, &names, "observer")?;
         let state_service = open_pubsub::<StateSample>(&node, &names.state, 1)?;
@@ -66,24 +62,19 @@ impl ObserverEndpoint {
         let full = |service: &str| IpcError::Setup { step: "create subscriber", name: service.to_string(), detail: "no spare subscriber slot (too many observers on this prefix)".into() };
         let state_sub = state_service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|_| full(&names.state))?;
         let torque_sub = torque_service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|_| full(&names.torque))?;
-        let listeners = match listen {
-            true => Some((
-                state_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.state_ready, e))?,
-                torque_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.torque_ready, e))?,
-            )),
-            false => None,
-        };
-        Ok(ObserverEndpoint {
+        let mut observer = ObserverEndpoint {
             state_sub,
             torque_sub,
-            listeners,
+            listeners: None,
             state_service,
             torque_service,
-            _state_ready: state_ready,
-            _torque_ready: torque_ready,
+            state_ready,
+            torque_ready,
             _node: node,
             names,
-        })
+        };
+        observer.set_listening(true)?;
+        Ok(observer)
     }
 
     /// Whether the loop's doorbells wake this observer.
@@ -98,8 +89,8 @@ impl ObserverEndpoint {
             (true, false) => {
                 let names = &self.names;
                 self.listeners = Some((
-                    self._state_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.state_ready, e))?,
-                    self._torque_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.torque_ready, e))?,
+                    self.state_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.state_ready, e))?,
+                    self.torque_ready.listener_builder().create().map_err(|e| setup_err("create listener", &names.torque_ready, e))?,
                 ));
             }
             (false, true) => self.listeners = None,
