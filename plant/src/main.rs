@@ -189,12 +189,8 @@ fn bad(msg: String) -> Result<(), Fail> {
     Err(Fail::BadInput(msg))
 }
 
-fn check_range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
-    if v.is_finite() && v > lo_excl && v <= hi_incl {
-        Ok(())
-    } else {
-        bad(format!("{name}: {v} must be > {lo_excl} and <= {hi_incl}"))
-    }
+fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
+    runtime::cli::check_range(option, v, lo_excl, hi_incl).map_err(|e| Fail::BadInput(e.to_string()))
 }
 
 fn resolve(cli: &Cli) -> Result<Config, Fail> {

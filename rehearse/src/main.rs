@@ -83,12 +83,8 @@ fn bad(msg: impl Into<String>) -> Fail {
     Fail::BadInput(msg.into())
 }
 
-fn range(name: &str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
-    if v.is_finite() && v > lo_excl && v <= hi_incl {
-        Ok(())
-    } else {
-        Err(bad(format!("{name}: {v} must be > {lo_excl} and <= {hi_incl}")))
-    }
+fn range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), Fail> {
+    runtime::cli::check_range(option, v, lo_excl, hi_incl).map_err(|e| bad(e.to_string()))
 }
 
 /// Where the sibling binaries are: next to this executable. When started by `cargo run` of

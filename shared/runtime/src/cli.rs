@@ -19,6 +19,15 @@ pub struct BadOption {
     pub message: String,
 }
 
+/// `option`'s value `v` must be finite, > `lo_excl` and <= `hi_incl`.
+pub fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Result<(), BadOption> {
+    if v.is_finite() && v > lo_excl && v <= hi_incl {
+        Ok(())
+    } else {
+        Err(BadOption { option, message: format!("{v} must be > {lo_excl} and <= {hi_incl}") })
+    }
+}
+
 /// The end of every binary's `--help` (`after_help`): what each exit code means, the same in
 /// every binary (README, *Exit codes*; docs/faults.md per binary).
 pub const EXIT_CODES: &str = "\
