@@ -2,8 +2,6 @@
 //! feasible and infeasible instances of the LMI family, the printed polytope, and a counting
 //! allocator proving that a solve after the first allocates nothing.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use lmi::clarabel_solver::ClarabelSolver;
@@ -15,44 +13,14 @@ use heapless::Vec as HVec;
 use nalgebra::{Matrix2, Matrix5, Matrix5x2, Vector5};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use runtime::alloc_count::{thread_allocations as allocations, CountingAllocator};
 use shared::config::{Formulation, Interval, VertexSet};
 use shared::model::State;
 use shared::reference::Reference;
 
-// ---------------------------------------------------------------------------------------
-// Counting allocator (per thread, so parallel tests do not disturb each other).
-// ---------------------------------------------------------------------------------------
-
-struct Counting;
-
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        System.realloc(ptr, layout, new_size)
-    }
-}
-
+// The binaries' own counting allocator (per thread, so parallel tests do not disturb each other).
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCS.with(|c| c.get())
-}
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 // ---------------------------------------------------------------------------------------
 // Instances.
