@@ -12,7 +12,7 @@ use super::{run_campaign, CampaignError, Plan, Progress, MAX_THREADS};
 use crate::offline::{GainUpdate, LawChoice, LawKind, SolverKind};
 use crate::options::ConfigArgs;
 
-fn scale_span(s: &str) -> Result<Span, String> {
+fn scale_span(s: &str) -> Result<Span, sample::SpanError> {
     let span = Span::parse(s)?;
     span.check_within(SCALE_BOUNDS.0, SCALE_BOUNDS.1)?;
     Ok(span)

@@ -15,6 +15,27 @@ pub const MAX_DELAY_PERIODS: u32 = 100;
 /// Plausible range of a parameter scale (as `simulation.cases` accepts).
 pub const SCALE_BOUNDS: (f64, f64) = (1e-3, 1e3);
 
+/// Why a range option (`--mass-scale`, `--input-delay`, ...) was refused; clap names the option.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SpanError {
+    #[error("'{0}' is not a number")]
+    NotANumber(String),
+    #[error("'{0}' is not finite")]
+    NotFinite(String),
+    #[error("'{0}' is not a whole number of periods >= 0")]
+    NotAWholeNumber(String),
+    #[error("{0} is above the cap of {MAX_DELAY_PERIODS} periods")]
+    AboveCap(u32),
+    #[error("{0} is inverted: LO must be < HI")]
+    Inverted(String),
+    #[error("{0} is empty: LO must be < HI")]
+    Empty(String),
+    #[error("{span} is empty: LO must be < HI (write one value, {value}, for a fixed one)")]
+    EmptyReal { span: String, value: f64 },
+    #[error("[{lo}, {hi}] must lie within [{min:e}, {max:e}] (a scale is a positive multiple of nominal)")]
+    OutOfBounds { lo: f64, hi: f64, min: f64, max: f64 },
+}
+
 /// A closed interval [lo, hi] with lo < hi, or one fixed value (lo == hi).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Span {
@@ -32,19 +53,19 @@ impl Span {
     }
 
     /// `LO..HI` or a single value `V`. An inverted (`2..1`) or empty (`1..1`) range is refused.
-    pub fn parse(s: &str) -> Result<Span, String> {
-        let num = |t: &str| -> Result<f64, String> {
-            let v: f64 = t.trim().parse().map_err(|_| format!("'{t}' is not a number"))?;
-            if v.is_finite() { Ok(v) } else { Err(format!("'{t}' is not finite")) }
+    pub fn parse(s: &str) -> Result<Span, SpanError> {
+        let num = |t: &str| -> Result<f64, SpanError> {
+            let v: f64 = t.trim().parse().map_err(|_| SpanError::NotANumber(t.into()))?;
+            if v.is_finite() { Ok(v) } else { Err(SpanError::NotFinite(t.into())) }
         };
         match s.split_once("..") {
             None => Ok(Span::fixed(num(s)?)),
             Some((a, b)) => {
                 let (lo, hi) = (num(a)?, num(b)?);
                 if lo > hi {
-                    Err(format!("{s} is inverted: LO must be < HI"))
+                    Err(SpanError::Inverted(s.into()))
                 } else if lo == hi {
-                    Err(format!("{s} is empty: LO must be < HI (write one value, {lo}, for a fixed one)"))
+                    Err(SpanError::EmptyReal { span: s.into(), value: lo })
                 } else {
                     Ok(Span { lo, hi })
                 }
@@ -53,11 +74,11 @@ impl Span {
     }
 
     /// Both ends within [min, max].
-    pub fn check_within(&self, min: f64, max: f64) -> Result<(), String> {
+    pub fn check_within(&self, min: f64, max: f64) -> Result<(), SpanError> {
         if self.lo >= min && self.hi <= max {
             Ok(())
         } else {
-            Err(format!("[{}, {}] must lie within [{min:e}, {max:e}] (a scale is a positive multiple of nominal)", self.lo, self.hi))
+            Err(SpanError::OutOfBounds { lo: self.lo, hi: self.hi, min, max })
         }
     }
 
@@ -87,17 +108,19 @@ pub struct DelaySpan {
 
 impl DelaySpan {
     /// `LO..HI` (inclusive) or one value.
-    pub fn parse(s: &str) -> Result<DelaySpan, String> {
-        let num = |t: &str| -> Result<u32, String> {
-            let v: u32 = t.trim().parse().map_err(|_| format!("'{t}' is not a whole number of periods >= 0"))?;
-            if v <= MAX_DELAY_PERIODS { Ok(v) } else { Err(format!("{v} is above the cap of {MAX_DELAY_PERIODS} periods")) }
+    pub fn parse(s: &str) -> Result<DelaySpan, SpanError> {
+        let num = |t: &str| -> Result<u32, SpanError> {
+            let v: u32 = t.trim().parse().map_err(|_| SpanError::NotAWholeNumber(t.into()))?;
+            if v <= MAX_DELAY_PERIODS { Ok(v) } else { Err(SpanError::AboveCap(v)) }
         };
         match s.split_once("..") {
             None => num(s).map(|v| DelaySpan { lo: v, hi: v }),
             Some((a, b)) => {
                 let (lo, hi) = (num(a)?, num(b)?);
-                if lo >= hi {
-                    Err(format!("{s} is {}: LO must be < HI", if lo > hi { "inverted" } else { "empty" }))
+                if lo > hi {
+                    Err(SpanError::Inverted(s.into()))
+                } else if lo == hi {
+                    Err(SpanError::Empty(s.into()))
                 } else {
                     Ok(DelaySpan { lo, hi })
                 }
@@ -256,13 +279,13 @@ mod tests {
     fn spans_parse_and_refuse_empty_or_inverted() {
         assert_eq!(Span::parse("0.5..2").unwrap(), Span { lo: 0.5, hi: 2.0 });
         assert_eq!(Span::parse("1.25").unwrap(), Span::fixed(1.25));
-        assert!(Span::parse("2..1").unwrap_err().contains("inverted"));
-        assert!(Span::parse("1..1").unwrap_err().contains("empty"));
+        assert!(Span::parse("2..1").unwrap_err().to_string().contains("inverted"));
+        assert!(Span::parse("1..1").unwrap_err().to_string().contains("empty"));
         assert!(Span::parse("a..1").is_err() && Span::parse("nan").is_err() && Span::parse("1..inf").is_err());
         assert!(Span::parse("-1..2").unwrap().check_within(SCALE_BOUNDS.0, SCALE_BOUNDS.1).is_err());
         assert_eq!(DelaySpan::parse("0..3").unwrap(), DelaySpan { lo: 0, hi: 3 });
         assert!(DelaySpan::parse("3..1").is_err() && DelaySpan::parse("-1").is_err());
-        assert!(DelaySpan::parse(&(MAX_DELAY_PERIODS + 1).to_string()).unwrap_err().contains("cap"));
+        assert!(DelaySpan::parse(&(MAX_DELAY_PERIODS + 1).to_string()).unwrap_err().to_string().contains("cap"));
     }
 
     #[test]
