@@ -450,9 +450,10 @@ pub fn sym_sqrt<const D: usize>(m: &nalgebra::SMatrix<f64, D, D>) -> nalgebra::S
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
+    /// A deterministic problem with `nv` vertices (not a robot's: any A and B).
     pub(crate) fn sample_data(nv: usize) -> ProblemData {
         let mut vertices = HVec::new();
         for j in 0..nv {

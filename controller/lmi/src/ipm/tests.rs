@@ -5,25 +5,15 @@ use super::kernels::*;
 use super::step::max_step;
 use super::*;
 use crate::problem::ProblemData;
-use crate::problem::{Vertex, MAX_VERTICES};
-use heapless::Vec as HVec;
-use nalgebra::{Matrix2, Matrix5, Matrix5x2, Vector5};
+use nalgebra::Matrix5;
 
+/// `problem`'s sample with every A pulled towards 0.8 I, which the kernels' tests need.
 fn data(nv: usize) -> ProblemData {
-    let mut vertices: HVec<Vertex, MAX_VERTICES> = HVec::new();
-    for j in 0..nv {
-        let s = 1.0 + 0.1 * j as f64;
-        let a = Matrix5::from_fn(|r, c| ((r * 5 + c) as f64 * 0.37 * s).sin() * 0.3 + if r == c { 0.8 } else { 0.0 });
-        let b = Matrix5x2::from_fn(|r, c| ((r * 2 + c) as f64 * 0.91 + s).cos());
-        vertices.push(Vertex { a, b }).unwrap();
+    let mut d = crate::problem::tests::sample_data(nv);
+    for v in d.vertices.iter_mut() {
+        v.a = Matrix5::from_fn(|r, c| v.a[(r, c)] * 0.3 + if r == c { 0.8 } else { 0.0 });
     }
-    ProblemData {
-        e: Vector5::new(1.0, -2.0, 0.5, 0.25, -0.75),
-        u_tilde_max: 3.0,
-        vertices,
-        q1_sqrt: Matrix5::from_fn(|r, c| if r == c { 1.0 + r as f64 } else { 0.1 }),
-        r_sqrt: Matrix2::new(0.3, 0.05, 0.05, 0.2),
-    }
+    d
 }
 
 fn inverse_of(m: &Mat, d: usize) -> Mat {
