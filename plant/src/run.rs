@@ -44,6 +44,7 @@
 //! rate-limited dead-node scan, and the checkpoints (summary rewrites by the sink) are
 //! excluded from the count.
 
+use std::ops::ControlFlow;
 use std::time::Duration;
 
 use serde::Serialize;
@@ -634,6 +635,16 @@ pub enum LoopError {
     Ipc { what: String, source: IpcError },
 }
 
+/// The seq after a served period, or how the loop ended and the seq it ended at (a stop
+/// still counts the period it answered; a lost controller does not).
+fn next_seq(served: Served, k: u64) -> ControlFlow<(End, u64), u64> {
+    match served {
+        Served::Next => ControlFlow::Continue(k + 1),
+        Served::Stop => ControlFlow::Break((End::Interrupted, k + 1)),
+        Served::Lost => ControlFlow::Break((End::ControllerLost { seq: k }, k)),
+    }
+}
+
 /// Runs the loop until all steps ran, a stop is requested, or the controller is lost.
 /// The controller must already be present (see `PlantEndpoint::wait_for_controller`).
 /// `Err`: an IPC or I/O failure, or a diverged integrator.
@@ -689,15 +700,10 @@ pub fn run(
                     end = End::Interrupted;
                     break;
                 }
-                match lp.serve(k, None, None)? {
-                    Served::Next => k += 1,
-                    Served::Stop => {
-                        k += 1;
-                        end = End::Interrupted;
-                        break;
-                    }
-                    Served::Lost => {
-                        end = End::ControllerLost { seq: k };
+                match next_seq(lp.serve(k, None, None)?, k) {
+                    ControlFlow::Continue(next) => k = next,
+                    ControlFlow::Break((stopped, next)) => {
+                        (end, k) = (stopped, next);
                         break;
                     }
                 }
@@ -762,15 +768,10 @@ pub fn run(
                     }
                 }
                 let i = k - k0;
-                match lp.serve(k, Some(sched.deadline(i, m)), Some(jitter))? {
-                    Served::Next => k += 1,
-                    Served::Stop => {
-                        k += 1;
-                        end = End::Interrupted;
-                        break;
-                    }
-                    Served::Lost => {
-                        end = End::ControllerLost { seq: k };
+                match next_seq(lp.serve(k, Some(sched.deadline(i, m)), Some(jitter))?, k) {
+                    ControlFlow::Continue(next) => k = next,
+                    ControlFlow::Break((stopped, next)) => {
+                        (end, k) = (stopped, next);
                         break;
                     }
                 }
