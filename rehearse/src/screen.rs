@@ -54,19 +54,37 @@ fn opt_num(v: Option<&Value>, prec: usize, unit: &str) -> String {
     }
 }
 
-/// The report's lines, each ending in a newline.
+/// Appends one line (format arguments) and its newline to the screen.
+macro_rules! say {
+    ($screen:expr, $($arg:tt)*) => {{
+        $screen.push_str(&format!($($arg)*));
+        $screen.push('\n');
+    }};
+}
+
+/// The report's lines, each ending in a newline: the run's figures, then what a crash or the
+/// two-host link did, the timing table, and where the outputs are.
 pub(crate) fn report(i: &Inputs<'_>) -> String {
     let mut screen = String::new();
-    macro_rules! say {
-        ($($arg:tt)*) => {{
-            screen.push_str(&format!($($arg)*));
-            screen.push('\n');
-        }};
+    figures_lines(&mut screen, i);
+    if let Some(r) = i.crash_report {
+        crash_lines(&mut screen, r, i.faults);
     }
-    let (cli, config, summary, timing, faults) = (i.cli, i.config, i.summary, i.timing, i.faults);
-    let (plant_sum, ctl_sum, wall_s, steps, out) = (i.plant_sum, i.ctl_sum, i.wall_s, i.steps, i.out);
+    if let (Some(h), Some(two)) = (i.hosts, i.summary.get("two_host")) {
+        two_host_line(&mut screen, h, two, i.cli);
+    }
+    timing_table(&mut screen, i.timing);
+    outputs_lines(&mut screen, i);
+    screen
+}
+
+/// Processes, tracking, deadline, plant and fault counts: one line each.
+fn figures_lines(screen: &mut String, i: &Inputs<'_>) {
+    let (cli, config, summary, faults) = (i.cli, i.config, i.summary, i.faults);
+    let (plant_sum, ctl_sum, wall_s, steps) = (i.plant_sum, i.ctl_sum, i.wall_s, i.steps);
     let t = |k: &str| summary.get(k);
     say!(
+        screen,
         "  processes    plant: exit {} ({})   controller: exit {} ({})   wall {:.1} s",
         exit_codes(i.plants),
         get(&plant_sum, "outcome").as_str().unwrap_or("no summary"),
@@ -75,6 +93,7 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
         wall_s
     );
     say!(
+        screen,
         "  tracking     gamma0 {}  settle {}  final error {}  max |u| {} (u_max {})  fallback steps {}  open-loop answers {} (safe-state commands {})",
         opt_num(t("gamma0"), 3, ""),
         opt_num(t("settle_time_s"), 1, " s"),
@@ -88,6 +107,7 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
     let dm = summary.get("deadline_misses").cloned().unwrap_or(Value::Null);
     let dmv = |k: &str| dm.get(k).map_or("-".into(), |v| v.to_string());
     say!(
+        screen,
         "  deadline     budget {}  misses: budget_exceeded {} solver_failure {} infeasible {} verification_failed {} no_gain {}; longest streak {}",
         opt_num(t("solve_budget_ms"), 1, " ms").replace('-', "none"),
         dmv("budget_exceeded"),
@@ -99,6 +119,7 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
     );
     let pv = |k: &str| summary.get(k).map_or("-".into(), |v| v.to_string());
     say!(
+        screen,
         "  plant        answered {}/{}  late {}  held {}  rejected {}  open-loop {}  stale {}  skipped periods {}",
         pv("plant_answered"),
         steps,
@@ -111,6 +132,7 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
     );
     let fv = |k: &str| faults.get(k).map_or("-".into(), |v| v.to_string());
     say!(
+        screen,
         "  faults       {}: watchdog trips {}  safe-state steps {}  max detect {} ms  reconnects {}  controller lost {}  plant lost {}  rejected {}  above u_max {}",
         cli.fault.map_or("none injected", |f| f.name()),
         fv("watchdog_trips"),
@@ -122,59 +144,70 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
         faults["rejected_samples"].as_object().map_or(0, |o| o.values().filter_map(Value::as_u64).sum::<u64>()),
         fv("torques_above_umax"),
     );
-    if let Some(r) = i.crash_report {
-        let restarted = faults.pointer("/kill/restarted_after_ms").and_then(Value::as_f64);
-        let detect = faults.pointer("/kill/kill_to_safe_state_ms").and_then(Value::as_f64);
-        let lost = faults.pointer("/kill/kill_to_plant_lost_ms").and_then(Value::as_f64);
-        let link = r.victim == "link";
-        say!(
-            "               {} {} at step {}{}{}",
-            r.victim,
-            if link { "cut" } else { "killed" },
-            r.rows_at_kill,
-            restarted.map_or(if link { ", not restored".into() } else { ", not restarted".into() }, |ms| format!(", {} after {ms:.0} ms", if link { "restored" } else { "restarted" })),
-            detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the {}", if link { "cut" } else { "kill" })),
-        );
-        if let Some(ms) = lost {
-            say!("               the controller declared its plant lost {ms:.1} ms after the {}", if link { "cut" } else { "kill" });
-        }
-        if let Some(n) = &r.note {
-            say!("               {n}");
-        }
+}
+
+/// What the killed process or the cut link did, and when the plant was safe.
+fn crash_lines(screen: &mut String, r: &CrashReport, faults: &Value) {
+    let restarted = faults.pointer("/kill/restarted_after_ms").and_then(Value::as_f64);
+    let detect = faults.pointer("/kill/kill_to_safe_state_ms").and_then(Value::as_f64);
+    let lost = faults.pointer("/kill/kill_to_plant_lost_ms").and_then(Value::as_f64);
+    let link = r.victim == "link";
+    say!(
+        screen,
+        "               {} {} at step {}{}{}",
+        r.victim,
+        if link { "cut" } else { "killed" },
+        r.rows_at_kill,
+        restarted.map_or(if link { ", not restored".into() } else { ", not restarted".into() }, |ms| format!(", {} after {ms:.0} ms", if link { "restored" } else { "restarted" })),
+        detect.map_or(String::new(), |ms| format!("; the plant was in its safe state {ms:.1} ms after the {}", if link { "cut" } else { "kill" })),
+    );
+    if let Some(ms) = lost {
+        say!(screen, "               the controller declared its plant lost {ms:.1} ms after the {}", if link { "cut" } else { "kill" });
     }
-    if let (Some(h), Some(two)) = (i.hosts, summary.get("two_host")) {
-        let side = |k: &str| two.get(k).cloned().unwrap_or(Value::Null);
-        let (a, b) = (side("plant_side"), side("controller_side"));
-        let ud = |v: &Value| format!("{}/{}", get(v, "remote_bridge_ups"), get(v, "remote_bridge_downs"));
-        say!(
-            "  two hosts    {} via {} ({}), lease {} ms; link ups/downs seen by A {} B {}; {}; frames A->B {} B->A {} (gaps {} / {})",
-            h.layout,
-            h.endpoint,
-            h.transport,
-            cli.bridge_lease_ms,
-            ud(&a),
-            ud(&b),
-            {
-                let ms = |v: &Value| {
-                    get(v, "loss_detect_ms").as_array().map_or_else(Vec::new, |l| l.iter().filter_map(Value::as_f64).map(|ms| format!("{ms:.0}")).collect::<Vec<_>>())
-                };
-                let (la, lb) = (ms(&a), ms(&b));
-                if la.is_empty() && lb.is_empty() {
-                    "no loss of link".to_string()
-                } else {
-                    format!("loss reported after the last frame: A [{}] ms, B [{}] ms", la.join(", "), lb.join(", "))
-                }
-            },
-            get(&a, "frames_sent"),
-            get(&b, "frames_sent"),
-            get(&b, "frame_gaps"),
-            get(&a, "frame_gaps"),
-        );
+    if let Some(n) = &r.note {
+        say!(screen, "               {n}");
     }
-    say!("  timing (us)  {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "", "n", "min", "mean", "p50", "p90", "p99", "p99.9", "max");
+}
+
+/// The two-host link: layout, lease, link ups and downs, loss detection, frames.
+fn two_host_line(screen: &mut String, h: &Hosts, two: &Value, cli: &Cli) {
+    let side = |k: &str| two.get(k).cloned().unwrap_or(Value::Null);
+    let (a, b) = (side("plant_side"), side("controller_side"));
+    let ud = |v: &Value| format!("{}/{}", get(v, "remote_bridge_ups"), get(v, "remote_bridge_downs"));
+    say!(
+        screen,
+        "  two hosts    {} via {} ({}), lease {} ms; link ups/downs seen by A {} B {}; {}; frames A->B {} B->A {} (gaps {} / {})",
+        h.layout,
+        h.endpoint,
+        h.transport,
+        cli.bridge_lease_ms,
+        ud(&a),
+        ud(&b),
+        {
+            let ms = |v: &Value| {
+                get(v, "loss_detect_ms").as_array().map_or_else(Vec::new, |l| l.iter().filter_map(Value::as_f64).map(|ms| format!("{ms:.0}")).collect::<Vec<_>>())
+            };
+            let (la, lb) = (ms(&a), ms(&b));
+            if la.is_empty() && lb.is_empty() {
+                "no loss of link".to_string()
+            } else {
+                format!("loss reported after the last frame: A [{}] ms, B [{}] ms", la.join(", "), lb.join(", "))
+            }
+        },
+        get(&a, "frames_sent"),
+        get(&b, "frames_sent"),
+        get(&b, "frame_gaps"),
+        get(&a, "frame_gaps"),
+    );
+}
+
+/// The timing table: one row per measured interval, the bridges' rows on two hosts.
+fn timing_table(screen: &mut String, timing: &Map<String, Value>) {
+    say!(screen, "  timing (us)  {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "", "n", "min", "mean", "p50", "p90", "p99", "p99.9", "max");
     let mut row = |name: &str, v: &Value| {
         let f = |k: &str| num(v.get(k).unwrap_or(&Value::Null));
         say!(
+            screen,
             "               {:<17} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
             name,
             v.get("n").map_or("-".into(), |n| n.to_string()),
@@ -199,15 +232,18 @@ pub(crate) fn report(i: &Inputs<'_>) -> String {
             }
         }
     }
-    if let Some(note) = figures::percentile_note(&timing) {
-        say!("{note}");
+    if let Some(note) = figures::percentile_note(timing) {
+        say!(screen, "{note}");
     }
-    say!("  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm, *.png; plant/ and controller/ hold each process's own", out.display());
+}
+
+/// Where the outputs and the recording are, and each pass criterion's verdict.
+fn outputs_lines(screen: &mut String, i: &Inputs<'_>) {
+    say!(screen, "  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm, *.png; plant/ and controller/ hold each process's own", i.out.display());
     if let Some(r) = i.recording {
-        say!("  recording    {} (recorder exit {}); replay: controller replay {} --config {}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
+        say!(screen, "  recording    {} (recorder exit {}); replay: controller replay {} --config {}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
     }
     for v in i.verdicts {
-        say!("  criterion    {:<40} {:>12}  {}", v.criterion.to_string(), v.value.map_or("absent".into(), |x| format!("{x}")), if v.pass { "pass" } else { "FAIL" });
+        say!(screen, "  criterion    {:<40} {:>12}  {}", v.criterion.to_string(), v.value.map_or("absent".into(), |x| format!("{x}")), if v.pass { "pass" } else { "FAIL" });
     }
-    screen
 }
