@@ -10,7 +10,6 @@ pub mod campaign;
 pub mod deadline;
 pub mod law;
 pub mod offline;
-pub mod options;
 pub mod records;
 pub mod replay;
 pub mod table;

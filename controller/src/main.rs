@@ -12,7 +12,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use controller::offline::{run_offline, GainUpdate, LawChoice, LawError, LawKind, OfflineRun, SolverKind};
-use controller::options::ConfigArgs;
+use runtime::cli::ConfigArgs;
 use controller::records::TrackingSummary;
 use shared::choice::WaitStrategy;
 use shared::config::{Config, ConfigError, PlantCase};

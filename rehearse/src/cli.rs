@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, ValueEnum};
 use crate::scenario::Scenario;
 use runtime::cli::choice;
-use shared::config::{Config, Formulation, ReferenceKind, VertexSet};
+use shared::config::Config;
 use crate::two_host::TwoHost;
 use crate::{bad, range, Fail};
 
@@ -38,25 +38,13 @@ pub(crate) struct Cli {
     /// Realtime: run this many times faster than real time.
     #[arg(long, allow_hyphen_values = true, default_value_t = 1.0)]
     pub(crate) time_scale: f64,
-    /// Simulated duration in seconds (default: the configuration's, 20 s).
-    #[arg(long, allow_hyphen_values = true)]
-    pub(crate) duration: Option<f64>,
-    /// TOML configuration file, passed to both processes.
-    #[arg(long)]
-    pub(crate) config: Option<PathBuf>,
+    /// The configuration both processes get (resolved here, written once, passed to both).
+    #[command(flatten)]
+    pub(crate) scenario: runtime::cli::ConfigArgs,
     /// iceoryx2's root directory for both processes (sets ipc.root_dir of the configuration
     /// they read). Default: the configuration's, else /tmp/iceoryx2-u<uid>.
     #[arg(long, value_name = "DIR")]
     pub(crate) iceoryx2_root: Option<PathBuf>,
-    /// Error model of the polytope (controller).
-    #[arg(long, value_parser = choice::<Formulation>())]
-    pub(crate) formulation: Option<Formulation>,
-    /// Vertex set (controller).
-    #[arg(long, value_parser = choice::<VertexSet>())]
-    pub(crate) vertices: Option<VertexSet>,
-    /// Reference trajectory (both).
-    #[arg(long, value_parser = choice::<ReferenceKind>())]
-    pub(crate) reference: Option<ReferenceKind>,
     /// True mass as a multiple of nominal (plant).
     #[arg(long, allow_hyphen_values = true, default_value_t = 1.0)]
     pub(crate) mass_scale: f64,
@@ -216,15 +204,10 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     if let Some(p) = &cli.prefix {
         shared::contract::validate_prefix(p).map_err(|e| bad(format!("--prefix: {e}")))?;
     }
-    let mut config = match &cli.config {
-        Some(path) => runtime::files::load_config(path).map_err(|e| bad(e.to_string()))?,
-        None => Config::default(),
-    };
-    config.apply_choices(cli.formulation, cli.vertices, cli.reference);
-    if let Some(d) = cli.duration {
+    if let Some(d) = cli.scenario.duration {
         range("--duration", d, 0.0, 1e9)?;
-        config.simulation.duration_s = d;
     }
+    let mut config = cli.scenario.load().map_err(|e| bad(e.to_string()))?;
     config.validate().map_err(|e| bad(e.to_string()))?;
     if let Some(w) = cli.lockstep_watchdog_s {
         range("--lockstep-watchdog-s", w, 0.0, 86_400.0)?;
@@ -278,4 +261,25 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
         return Err(bad("--two-host-insecure: needs --two-host (there is no link on one host)"));
     }
     Ok(config)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared::config::{Formulation, ReferenceKind, VertexSet};
+
+    /// The configuration options are the controller's own (`runtime::cli::ConfigArgs`), and
+    /// what they choose reaches the configuration both processes get.
+    #[test]
+    fn configuration_options_resolve_into_the_shared_configuration() {
+        let cli = Cli::try_parse_from(["rehearse", "--formulation", "frozen-heading", "--vertices", "paired", "--reference", "line", "--duration", "3"]).unwrap();
+        let config = resolve(&cli).unwrap();
+        assert_eq!(config.controller.formulation, Formulation::FrozenHeading);
+        assert_eq!(config.controller.vertices, VertexSet::Paired);
+        assert_eq!(config.reference.kind, ReferenceKind::Line);
+        assert_eq!(config.simulation.duration_s, 3.0);
+        let refused = resolve(&Cli::try_parse_from(["rehearse", "--duration", "0"]).unwrap()).unwrap_err();
+        assert!(refused.to_string().contains("--duration"), "{refused}");
+        assert_eq!(refused.code(), 2);
+    }
 }

@@ -10,7 +10,7 @@ use super::aggregate::Criteria;
 use super::sample::{self, DelaySpan, Sampling, Space, Span, MAX_RUNS, SCALE_BOUNDS};
 use super::{run_campaign, CampaignError, Plan, Progress, MAX_THREADS};
 use crate::offline::{GainUpdate, LawChoice, LawKind, SolverKind};
-use crate::options::ConfigArgs;
+use runtime::cli::ConfigArgs;
 
 fn scale_span(s: &str) -> Result<Span, sample::SpanError> {
     let span = Span::parse(s)?;

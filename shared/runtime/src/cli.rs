@@ -1,9 +1,14 @@
 //! What every binary's command line shares: the value parser of a named choice (its names
 //! listed by `--help`, anything else refused by clap with exit 2 naming the option) and the
-//! exit-code list each `--help` ends with.
+//! exit-code list each `--help` ends with, and the configuration options (`--config`,
+//! `--formulation`, ...) that the controller's commands and `rehearse` share.
+
+use std::path::PathBuf;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::Args;
 use shared::choice::Choice;
+use shared::config::{Config, ConfigError, Formulation, ReferenceKind, VertexSet};
 
 /// clap's parser for `T`: `--help` lists [`Choice::ALL`]'s names, any other value is refused
 /// (exit 2, the message names the option and the possible values).
@@ -46,6 +51,45 @@ Exit codes (the same in every labmate binary):
   6        bridge: the other bridge speaks another sample contract (refused peer)
   9        an injected --fault exit (tests)
   128 + n  stopped by signal n (130 SIGINT, 143 SIGTERM), outputs written";
+
+/// The configuration file and the choices the command line overrides in it.
+#[derive(Args, Clone, Debug)]
+pub struct ConfigArgs {
+    /// TOML configuration file (defaults: the paper's scenario).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Error model of the polytope.
+    #[arg(long, value_parser = choice::<Formulation>())]
+    pub formulation: Option<Formulation>,
+    /// How alpha/beta intervals become vertices (ignored by `printed`).
+    #[arg(long, value_parser = choice::<VertexSet>())]
+    pub vertices: Option<VertexSet>,
+    /// Reference trajectory.
+    #[arg(long, value_parser = choice::<ReferenceKind>())]
+    pub reference: Option<ReferenceKind>,
+    /// Simulated duration in seconds.
+    #[arg(long, allow_hyphen_values = true)]
+    pub duration: Option<f64>,
+}
+
+impl ConfigArgs {
+    /// The configuration file (or the defaults) with the overrides applied; the caller applies
+    /// its own and validates.
+    pub fn load(&self) -> Result<Config, ConfigError> {
+        let mut config = match &self.config {
+            Some(path) => crate::files::load_config(path)?,
+            None => Config::default(),
+        };
+        config.apply_choices(self.formulation, self.vertices, self.reference);
+        if let Some(d) = self.duration {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(ConfigError::new("--duration", format!("{d} must be > 0 and finite")));
+            }
+            config.simulation.duration_s = d;
+        }
+        Ok(config)
+    }
+}
 
 #[cfg(test)]
 mod tests {
