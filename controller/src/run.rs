@@ -501,7 +501,7 @@ impl<'a> Session<'a> {
         write_row(&mut self.line, &record).map_err(|e| RunError::Io(e.to_string()))?;
         self.csv.write_row(&self.line)?;
         self.tracking.push(&record);
-        if self.answered % 50 == 0 {
+        if self.answered.is_multiple_of(shared::records::CHECKPOINT_PERIODS) {
             // Periodic summary, so a run killed later still leaves a recent one.
             self.write(None)?;
         }

@@ -106,8 +106,8 @@ pub struct Checkpoint<'a> {
     pub z: [f64; 5],
 }
 
-/// How often the loop offers a checkpoint (periods).
-pub const CHECKPOINT_PERIODS: u64 = 50;
+/// How often the loop offers a checkpoint (periods): the one figure both processes use.
+pub use shared::records::CHECKPOINT_PERIODS;
 
 /// Name of an injected fault (CSV `fault` column).
 pub fn fault_name(f: FaultKind) -> &'static str {

@@ -10,6 +10,10 @@
 
 use serde::Serialize;
 
+/// How often a process rewrites its `summary.json` while it runs (periods, or answered
+/// samples for the controller), so that one killed later still leaves a recent summary.
+pub const CHECKPOINT_PERIODS: u64 = 50;
+
 /// Columns of `trajectory.csv` (`controller offline` and `controller run`, one row per solved
 /// step). More columns may follow these in a later version; these stay. The last eight are the
 /// run-time assurance's (docs/assurance.md), empty where a step has no value.
