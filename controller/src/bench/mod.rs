@@ -26,7 +26,7 @@ use runtime::ipc::{ControllerEndpoint, IpcConfig, PlantEndpoint};
 use shared::model::{integrate_zoh, State};
 use shared::timing::{LatencyRecorder, LatencyStats};
 
-use lmi::formulation::{empty_problem, fill_problem};
+use lmi::formulation::{empty_problem, fill_problem, ModelSpec};
 use lmi::ipm::{IpmSettings, IpmSolver};
 use controller::law::{model_spec, ControlLaw, RhcController};
 use lmi::problem::{verify, LmiSolution, ProblemData};
@@ -260,9 +260,12 @@ fn machine() -> String {
     format!("{cpu}, {} CPUs, Linux {}", std::thread::available_parallelism().map_or(0, |n| n.get()), kernel.trim())
 }
 
+/// The paper's default problem (the reference-frame model, independent vertices: 4 vertices),
+/// on which the closed loop runs and the allocations, the assurance and the table are measured.
+const PAPER_PROBLEM: (Formulation, VertexSet) = (Formulation::ReferenceFrame, VertexSet::Independent);
+
 /// The (t, z) states of a closed-loop run of the paper's scenario (nominal plant).
-fn closed_loop_states(config: &Config) -> Result<Vec<(f64, State)>, BenchError> {
-    let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
+fn closed_loop_states(config: &Config, spec: ModelSpec) -> Result<Vec<(f64, State)>, BenchError> {
     let mut law = RhcController::new(config, spec, make_solver(SolverKind::Ipm), None);
     let case = PlantCase { mass_scale: 1.0, inertia_scale: 1.0 };
     let records = simulate_case(config, &mut law, &case, |_| Ok(()), |_, _| {}, None).map_err(BenchError::io("the closed-loop run"))?;
@@ -448,7 +451,7 @@ fn ipm_figures(
 ) {
     warm_cold.push(ipm_start_figures(config, problems, f, v, "cold"));
     warm_cold.push(ipm_start_figures(config, problems, f, v, "warm"));
-    if f == Formulation::ReferenceFrame && v == VertexSet::Independent {
+    if (f, v) == PAPER_PROBLEM {
         warm_cold.push(ipm_start_figures(config, problems, f, v, "warm-no-refine"));
     }
     phases.push(ipm_phase_figures(config, problems, f, v));
@@ -473,8 +476,7 @@ fn allocs_per_call(warmup: usize, n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// The monitor's inputs along the closed-loop states: the ipm law's outputs and certificates.
-fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64, controller::assurance::Observation)> {
-    let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
+fn assurance_observations(config: &Config, spec: ModelSpec, states: &[(f64, State)]) -> Vec<(f64, controller::assurance::Observation)> {
     let mut law = RhcController::new(config, spec, make_solver(SolverKind::Ipm), None);
     states
         .iter()
@@ -482,12 +484,18 @@ fn assurance_observations(config: &Config, states: &[(f64, State)]) -> Vec<(f64,
         .map(|(k, (t, z))| {
             let out = law.update(*t, z);
             let z_d = law.reference_at(*t).z;
-            (*t, controller::assurance::observation(Formulation::ReferenceFrame, k as u64, z, &z_d, &out, ControlLaw::certificate(&law), true))
+            (*t, controller::assurance::observation(PAPER_PROBLEM.0, k as u64, z, &z_d, &out, ControlLaw::certificate(&law), true))
         })
         .collect()
 }
 
-fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -> Result<Allocations, BenchError> {
+fn measure_allocations(
+    config: &Config,
+    spec: ModelSpec,
+    states: &[(f64, State)],
+    observations: &[(f64, controller::assurance::Observation)],
+    prefix: &str,
+) -> Result<Allocations, BenchError> {
     let mut a = Allocations::default();
     let gains = config.nominal().gains();
     let u = shared::model::Input::new(0.5, -0.2);
@@ -496,7 +504,6 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
         z = integrate_zoh(&gains, &z, &u, config.simulation.period_s, config.simulation.rk4_substeps);
     });
 
-    let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
     let mut k = 0usize;
     let mut next_state = || {
         k = (k + 1) % states.len();
@@ -530,7 +537,6 @@ fn measure_allocations(config: &Config, states: &[(f64, State)], prefix: &str) -
         step += 1;
         monitor.observe(step, &output, Some(Duration::from_millis(90)));
     });
-    let observations = assurance_observations(config, states);
     let mut assurance = controller::assurance::AssuranceMonitor::new(config);
     let mut i = 0usize;
     a.assurance_monitor = allocs_per_call(10, 1000, || {
@@ -592,7 +598,8 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         }
     };
     say(format_args!("closed-loop states of the paper scenario (reference-frame/independent, ipm, nominal plant)"));
-    let mut states = closed_loop_states(config)?;
+    let paper = model_spec(config, PAPER_PROBLEM.0, PAPER_PROBLEM.1);
+    let mut states = closed_loop_states(config, paper)?;
     states.truncate(opts.states.max(1));
     let mut online = Vec::new();
     let mut ratios = Vec::new();
@@ -603,7 +610,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         let mut per_solver = Vec::new();
         for &solver in &opts.solvers {
             // The rebuild comparison is only measured on the default problem.
-            if solver == SolverKind::ClarabelRebuild && !(f == Formulation::ReferenceFrame && v == VertexSet::Independent) {
+            if solver == SolverKind::ClarabelRebuild && (f, v) != PAPER_PROBLEM {
                 continue;
             }
             say(format_args!("online solve {} / {} / {} on {} states", f.name(), v.name(), solver.name(), states.len()));
@@ -648,7 +655,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     }
     let ipm_kernels_ns = if with_ipm { ipm_kernel_figures() } else { Vec::new() };
     say(format_args!("offline-table step on the same states"));
-    let spec = model_spec(config, Formulation::ReferenceFrame, VertexSet::Independent);
+    let spec = paper;
     let offline_step_us = controller::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
         let mut law = controller::table::TableController::new(config, spec, table, true).ok()?;
         let mut rec = LatencyRecorder::new(0);
@@ -662,7 +669,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         Some(rec.stats())
     });
     say(format_args!("assurance monitor step on the same states"));
-    let observations = assurance_observations(config, &states);
+    let observations = assurance_observations(config, paper, &states);
     let mut assurance = controller::assurance::AssuranceMonitor::new(config);
     let mut rec = LatencyRecorder::new(0);
     for round in 0..20u64 {
@@ -676,7 +683,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     let assurance_step_us = rec.stats();
     let prefix = format!("bench{}x{}", std::process::id(), mono_now_ns() % 1_000_000_000);
     say(format_args!("allocations per step"));
-    let allocations = measure_allocations(config, &states, &format!("{prefix}a"))?;
+    let allocations = measure_allocations(config, paper, &states, &observations, &format!("{prefix}a"))?;
     let mut round_trips = Vec::new();
     let mut recorder_p99_ratio = Vec::new();
     if !opts.skip_round_trip {
