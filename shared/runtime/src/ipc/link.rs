@@ -73,6 +73,10 @@ pub(super) struct Link<Out: Payload, In: Payload> {
     pub(super) stats: LinkStats,
     /// iceoryx2 id of the publisher of the newest sample returned (0 before the first).
     pub(super) last_origin: u128,
+    /// A sample was taken without draining the notifications first (a look without a wait,
+    /// or a spin hit), so a datagram may still wait in the listener's socket: the next
+    /// blocking wait drains before it polls, instead of being woken by it.
+    undrained: bool,
 }
 
 /// Runs iceoryx2's dead-node cleanup for the endpoint on a helper thread, so that a wait
@@ -150,6 +154,7 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             scanner,
             stats: LinkStats::default(),
             last_origin: 0,
+            undrained: true,
         })
     }
 
@@ -176,14 +181,16 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
         }
         if newest.is_some() {
             self.stats.received += 1;
+            self.undrained = true;
         }
         Ok(newest)
     }
 
-    /// Collects pending notifications without blocking. Must run before every blocking poll:
-    /// it resets iceoryx2's "notified" state so the next notification writes to the socket.
+    /// Collects pending notifications without blocking: empties the socket and resets
+    /// iceoryx2's "notified" state (together, so the next notification writes to the socket).
     pub(super) fn drain_events(&mut self) -> Result<Events, IpcError> {
         let mut ev = Events::default();
+        self.undrained = false;
         self.listener
             .try_wait(|a| match a.id.as_value() {
                 EV_PEER_JOINED => ev.joined = true,
@@ -298,22 +305,33 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
                 core::hint::spin_loop();
             }
         }
+        // Drain, look, block; but drain before blocking only when a sample was taken without
+        // a drain (`undrained`). iceoryx2's notifier writes to the socket whenever the
+        // listener's state is not "notified", which it is only while a datagram waits in the
+        // socket, and only a drain empties the socket and resets that state together: so a
+        // notification is never missed by `ppoll`, and a skipped drain costs at most one
+        // early wake. A drain costs two receive calls even when nothing is pending; after a
+        // wake-up it is always needed, before a poll it was needed only after a spin hit or
+        // a look without a wait.
         loop {
-            // order matters: drain notifications, then look for data, then block
-            let ev = self.drain_events()?;
-            if let Some(v) = self.take_newest()? {
-                return Ok(WaitResult::Received(v));
-            }
-            if ev.left && !self.peer_counted() {
-                self.stats.peer_gone += 1;
-                return Ok(WaitResult::PeerGone);
+            if self.undrained {
+                let ev = self.drain_events()?;
+                if let Some(v) = self.take_newest()? {
+                    // taken right after its notification was drained
+                    self.undrained = false;
+                    return Ok(WaitResult::Received(v));
+                }
+                if ev.left && !self.peer_counted() {
+                    self.stats.peer_gone += 1;
+                    return Ok(WaitResult::PeerGone);
+                }
             }
             let now = mono_now_ns();
             if now >= deadline {
                 break;
             }
             match self.poll_listener(deadline - now)? {
-                Poll::Ready | Poll::TimedOut => {}
+                Poll::Ready | Poll::TimedOut => self.undrained = true,
                 Poll::Interrupted => return Ok(WaitResult::Interrupted),
             }
         }

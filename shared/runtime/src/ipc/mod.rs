@@ -32,7 +32,8 @@
 //!
 //! Waits block on the iceoryx2 event [`Listener`]: its file descriptor is multiplexed with
 //! `ppoll(2)` (a nanosecond timeout, hrtimer-backed) and the pending notifications are then
-//! collected with `Listener::try_wait`. We do not use `Listener::timed_wait` (it sets
+//! collected with `Listener::try_wait`, after a wake-up only (before a poll only when a sample
+//! was taken without one: each `try_wait` costs one or two receive calls). We do not use `Listener::timed_wait` (it sets
 //! `SO_RCVTIMEO`, which the kernel rounds to scheduler ticks: 4 ms at HZ=250) nor
 //! `WaitSet::wait_and_process_once_with_timeout` (epoll with milliseconds, rounded up, and heap
 //! allocations per wake-up), because the realtime plant's per-period deadline needs better than
