@@ -617,3 +617,46 @@ fn closed_loop_problems(formulation: Formulation, vs: VertexSet, n: usize) -> Ve
         })
         .collect()
 }
+
+/// The control path's acceptance (`problem::accepts`, Cholesky factorisations) takes the same
+/// decision as the eigenvalue verification (`problem::verify`) on solved random instances and
+/// closed-loop states, and on each solution pushed across the boundary: gamma shrunk (LMI 12's
+/// gamma I blocks) and Q shifted towards singular, which lowers the smallest eigenvalues through
+/// -tolerance. Only a block within rounding of the tolerance may be decided differently.
+#[test]
+fn cholesky_acceptance_agrees_with_the_eigenvalue_verification() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let mut ipm = IpmSolver::new(IpmSettings::default());
+    let mut instances: Vec<ProblemData> = (0..60).map(|i| random_instance(&mut rng, 1 + i % 4, [Kind::Regular, Kind::PrintedVertex, Kind::TinyInput][i % 3])).collect();
+    instances.extend(closed_loop_problems(Formulation::ReferenceFrame, VertexSet::Independent, 40));
+    let (mut compared, mut accepted, mut rejected, mut near) = (0, 0, 0, 0);
+    for data in &instances {
+        let raw = ipm.solve(data, None);
+        if !matches!(raw.status, RawStatus::Solved | RawStatus::AlmostSolved) {
+            continue;
+        }
+        let base = LmiSolution::from_x(&raw.x);
+        let q_scale = base.q.symmetric_eigenvalues().min();
+        for g in [1.0, 1.0 - 1e-9, 1.0 - 1e-6, 1.0 - 1e-4, 0.99, 0.9, 0.5, 0.1] {
+            for shift in [0.0, 0.5, 0.999, 1.001, 2.0] {
+                let s = LmiSolution { q: base.q - Matrix5::identity() * (q_scale * shift), y: base.y, gamma: base.gamma * g };
+                let v = lmi::problem::verify(data, &s, VERIFY_TOL);
+                let fast = lmi::problem::accepts(data, &s, VERIFY_TOL);
+                compared += 1;
+                let boundary = (v.min_scaled_eigenvalue + VERIFY_TOL).abs() < 1e-12 || v.q_min_eigenvalue.abs() < 1e-12 * q_scale.max(1.0);
+                if boundary {
+                    near += 1;
+                    continue;
+                }
+                assert_eq!(fast, v.accepted, "gamma x{g}, Q - {shift} lambda_min(Q) I: accepts {fast}, verify {v:?}");
+                if v.accepted {
+                    accepted += 1;
+                } else {
+                    rejected += 1;
+                }
+            }
+        }
+    }
+    // both decisions were exercised, on most of the pairs
+    assert!(accepted >= 50 && rejected >= 50 && near * 10 < compared, "accepted {accepted}, rejected {rejected}, near the boundary {near} of {compared}");
+}

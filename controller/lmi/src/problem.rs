@@ -412,6 +412,34 @@ pub fn verify(data: &ProblemData, s: &LmiSolution, tolerance: f64) -> Verificati
     Verification { min_scaled_eigenvalue: if finite { worst.0 } else { f64::NAN }, worst_block: worst.1, q_min_eigenvalue: q_min, accepted }
 }
 
+/// M / max(1, max |M entry|) + tolerance I is positive definite, i.e. lambda_min(M) / scale >
+/// -tolerance, decided by a Cholesky factorisation of a block of any static size.
+macro_rules! holds_within {
+    ($m:expr, $tolerance:expr) => {{
+        let mut m = $m;
+        let scale = m.iter().fold(1.0f64, |a, v| a.max(v.abs()));
+        m /= scale;
+        for i in 0..m.nrows() {
+            m[(i, i)] += $tolerance;
+        }
+        m.cholesky().is_some()
+    }};
+}
+
+/// The decision of [`verify`] (`accepted`) without its figures: every block's scaled smallest
+/// eigenvalue above -tolerance and Q > 0, each decided by a Cholesky factorisation instead of
+/// an eigen-decomposition (several times cheaper, and what the control path needs). The two
+/// can differ only where a block's scaled smallest eigenvalue is within rounding (~1e-14) of
+/// -tolerance, or Q's of 0. [`verify`] gives the figures that explain a rejection.
+pub fn accepts(data: &ProblemData, s: &LmiSolution, tolerance: f64) -> bool {
+    let finite = s.q.iter().chain(s.y.iter()).all(|v| v.is_finite()) && s.gamma.is_finite();
+    finite
+        && holds_within!(lmi16_block(data, s), tolerance)
+        && holds_within!(lmi13_block(data, s), tolerance)
+        && data.vertices.iter().all(|vx| holds_within!(lmi12_block(data, vx, s), tolerance))
+        && s.q.cholesky().is_some()
+}
+
 /// A proof of infeasibility read off the data, if there is one: a vertex with B = 0 whose A
 /// has an eigenvalue of modulus >= 1 cannot satisfy LMI (12) for any gamma (the printed
 /// polytope's vertices 3 and 4). Such problems are only *weakly* infeasible — points that

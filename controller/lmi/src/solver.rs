@@ -6,7 +6,7 @@
 
 use std::time::{Duration, Instant};
 
-use crate::problem::{structural_infeasibility, verify, LmiSolution, ProblemData, Verification, N_VARS};
+use crate::problem::{accepts, structural_infeasibility, verify, LmiSolution, ProblemData, Verification, N_VARS};
 
 /// What a solver said about its run, before verification.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,6 +73,9 @@ pub struct SolveOutcome {
     pub raw: RawStatus,
     /// The verified solution and its gain F = Y Q^-1 (only when `status == Solved`).
     pub accepted: Option<(LmiSolution, nalgebra::Matrix2x5<f64>)>,
+    /// The figures of the check that rejected a claimed solution (`VerificationFailed`, or a
+    /// structurally infeasible problem's claim); `None` when the solution was accepted or
+    /// none was claimed.
     pub verification: Option<Verification>,
     pub iterations: u32,
     /// Wall time of the solver call plus verification.
@@ -91,15 +94,16 @@ pub fn solve_and_verify(
     let (status, accepted, verification) = match raw.status {
         RawStatus::Solved | RawStatus::AlmostSolved => {
             let s = LmiSolution::from_x(&raw.x);
-            let v = verify(data, &s, tolerance);
             // A structurally infeasible problem is only weakly infeasible: a "solution" that
             // passes the tolerance check is a numerical artefact, never a gain to apply.
             if structural_infeasibility(data).is_some() {
-                (SolveStatus::Infeasible, None, Some(v))
+                (SolveStatus::Infeasible, None, Some(verify(data, &s, tolerance)))
             } else {
-                match (v.accepted, s.gain()) {
-                    (true, Some(f)) => (SolveStatus::Solved, Some((s, f)), Some(v)),
-                    _ => (SolveStatus::VerificationFailed, None, Some(v)),
+                // the decision by Cholesky factorisations; the eigenvalues only to explain a
+                // rejection
+                match (accepts(data, &s, tolerance), s.gain()) {
+                    (true, Some(f)) => (SolveStatus::Solved, Some((s, f)), None),
+                    _ => (SolveStatus::VerificationFailed, None, Some(verify(data, &s, tolerance))),
                 }
             }
         }
