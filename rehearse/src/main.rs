@@ -213,7 +213,8 @@ fn push_or_stop(procs: &mut Vec<Proc>, started: Result<Proc, Fail>) -> Result<()
 /// certificates, command lines), start, supervise, merge and report. Still one piece because
 /// the set-up's locals (prefixes, directories, host wrappers, spawn closures) are what the start,
 /// the crash scenarios and the merge use; the pure parts live beside it (`args`, `summary`,
-/// `screen`, `figures`), and a struct for the resolved set-up would be the next split.
+/// `screen`, `figures`; below: the default budget, the banner, the merged timing, the exit
+/// code), and a struct for the resolved set-up would be the next split.
 fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let config = resolve(cli)?;
     let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
@@ -264,15 +265,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let derived = Derived::new(&config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
     let fault_ms = cli.fault_ms.unwrap_or_else(|| cli.fault.map_or(0.0, |f| f.default_ms(derived.wall_period_ms)));
     let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
-    // Realtime defaults: a synchronous law must answer within the wall-clock period, so its
-    // budget is the configured fraction of T / time scale. The asynchronous law's solve is off
-    // the critical path: its budget (10 T of wall clock) only bounds how stale a gain can get,
-    // so a loaded machine still produces gains (their age is reported). Lockstep: no budget.
-    let budget_ms = cli.solve_budget_ms.or_else(|| match (realtime, gain_update) {
-        (false, _) => None,
-        (true, GainUpdate::Sync) => Some(config.controller.solve_budget_fraction * config.simulation.period_s / cli.time_scale * 1e3),
-        (true, GainUpdate::Async) => Some((10.0 * config.simulation.period_s / cli.time_scale * 1e3).max(1000.0)),
-    });
+    let budget_ms = cli.solve_budget_ms.or_else(|| default_budget_ms(&config, realtime, gain_update, cli.time_scale));
 
     let (plant_dir, ctl_dir) = (out.join("plant"), out.join("controller"));
     let (plant_dir2, ctl_dir2) = (out.join("plant.2"), out.join("controller.2"));
@@ -293,33 +286,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     };
 
     let steps = config.simulation.steps();
-    println!(
-        "rehearse: {} mode{}, {} / {} / {} / {}, mass x{} inertia x{}, {} steps of {} s, prefix {prefix}",
-        if realtime { "realtime" } else { "lockstep" },
-        if realtime { format!(" at time scale {}", cli.time_scale) } else { String::new() },
-        config.controller.formulation.name(),
-        config.controller.vertices.name(),
-        cli.solver.map_or("clarabel", |s| s.name()),
-        match gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" },
-        cli.mass_scale,
-        cli.inertia_scale,
-        steps,
-        config.simulation.period_s,
-    );
-    if let Some(h) = &hosts {
-        println!("rehearse: two hosts: {}; prefixes {plant_prefix} (A: plant) and {ctl_prefix} (B: controller)", h.describe());
-    }
-    if let Some(f) = cli.fault {
-        println!(
-            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, README *Faults*)",
-            f.name(),
-            cli.fault_step,
-            if cli.fault_every > 0 { format!(" every {}", cli.fault_every) } else { String::new() },
-            if fault_ms > 0.0 { format!(", {fault_ms} ms") } else { String::new() },
-            derived.plant_detect_bound_ms(realtime),
-            derived.controller_detect_bound_ms()
-        );
-    }
+    print_banner(&Banner { cli, config: &config, realtime, gain_update, prefix: &prefix, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, hosts: hosts.as_ref(), fault_ms, derived: &derived });
     let _ = std::io::stdout().flush();
 
     // the recorder first, so the recording holds every sample; the plant's side in two hosts
@@ -480,24 +447,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         bridges: hosts.is_some(),
     });
 
-    let mut timing = Map::new();
-    for (name, src) in TIMING {
-        if !realtime && matches!(name, "wakeup_jitter_us" | "period_us") {
-            continue;
-        }
-        let from = if src == "plant" { &plant_sum } else { &ctl_sum };
-        timing.insert(name.into(), get(from, name));
-        let dir = if src == "plant" { &final_plant_dir } else { &final_ctl_dir };
-        for file in [format!("{name}.hist.txt"), format!("{name}.hgrm")] {
-            if let Err(e) = fs::copy(dir.join(&file), out.join(&file)) {
-                problems.push(format!("{}: {e}", dir.join(&file).display()));
-            }
-        }
-    }
-    if realtime {
-        timing.insert("wall_period_us".into(), get(&plant_sum, "wall_period_us"));
-        timing.insert("deadline_margin_us".into(), get(&plant_sum, "deadline_margin_us"));
-    }
+    let mut timing = merged_timing(&Sources { realtime, plant_sum: &plant_sum, ctl_sum: &ctl_sum, plant_dir: &final_plant_dir, ctl_dir: &final_ctl_dir, out }, &mut problems);
     if let Some((_, bridge_timing)) = &bridge_merge {
         timing.insert("bridge".into(), bridge_timing.clone());
     }
@@ -564,27 +514,15 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         }
     }
 
-    let mut code = if let Some(sig) = signalled {
-        (128 + sig).min(255) as u8
-    } else if !all_ok || !problems.is_empty() {
+    let ran_clean = all_ok && problems.is_empty();
+    let failed: Vec<String> = verdicts.iter().filter(|v| !v.pass).map(|v| v.criterion.to_string()).collect();
+    if signalled.is_none() && !ran_clean {
         eprintln!("rehearse: FAILED (plant {}, controller {})", screen::exit_codes(&plants), screen::exit_codes(&ctls));
-        // a child that rejected its arguments or configuration makes it bad input
-        let exited = |code: i32| procs.iter().any(|p| p.status.and_then(|s| s.code()) == Some(code));
-        if exited(2) {
-            2
-        } else if exited(i32::from(EXIT_CRITERIA_FAILED)) {
-            // the controller's --on-outside-design exit: the same "a check failed" code
-            EXIT_CRITERIA_FAILED
-        } else {
-            1
-        }
-    } else if verdicts.iter().any(|v| !v.pass) {
-        let failed: Vec<String> = verdicts.iter().filter(|v| !v.pass).map(|v| v.criterion.to_string()).collect();
+    } else if signalled.is_none() && !failed.is_empty() {
         eprintln!("rehearse: CRITERIA FAILED: {}", failed.join(", "));
-        EXIT_CRITERIA_FAILED
-    } else {
-        0
-    };
+    }
+    let codes: Vec<Option<i32>> = procs.iter().map(|p| p.status.and_then(|s| s.code())).collect();
+    let mut code = exit_code(signalled, ran_clean, &codes, !failed.is_empty());
     let report = report_md::ReportMd { dir: out, exit_code: code, screen: &screen, verdicts: &verdicts, config_toml: &config_toml, provenance: &provenance };
     if let Err(e) = report_md::write(&report) {
         eprintln!("rehearse: {}: {e}", out.join("report.md").display());
@@ -593,4 +531,148 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         }
     }
     Ok(code)
+}
+
+/// The solve budget when `--solve-budget-ms` is not given. Realtime: a synchronous law must
+/// answer within the wall-clock period, so its budget is the configured fraction of
+/// T / time scale; the asynchronous law's solve is off the critical path, so its budget (10 T
+/// of wall clock, at least 1 s) only bounds how stale a gain can get, and a loaded machine
+/// still produces gains (their age is reported). Lockstep: no budget.
+fn default_budget_ms(config: &shared::config::Config, realtime: bool, gain_update: GainUpdate, time_scale: f64) -> Option<f64> {
+    let period_ms = config.simulation.period_s / time_scale * 1e3;
+    match (realtime, gain_update) {
+        (false, _) => None,
+        (true, GainUpdate::Sync) => Some(config.controller.solve_budget_fraction * period_ms),
+        (true, GainUpdate::Async) => Some((10.0 * period_ms).max(1000.0)),
+    }
+}
+
+/// What the opening lines of a rehearsal say.
+struct Banner<'a> {
+    cli: &'a Cli,
+    config: &'a shared::config::Config,
+    realtime: bool,
+    gain_update: GainUpdate,
+    prefix: &'a str,
+    plant_prefix: &'a str,
+    ctl_prefix: &'a str,
+    hosts: Option<&'a Hosts>,
+    fault_ms: f64,
+    derived: &'a Derived,
+}
+
+/// The opening lines: mode, law, scenario and prefix; the two hosts; the injected fault.
+fn print_banner(b: &Banner<'_>) {
+    let (cli, config, realtime) = (b.cli, b.config, b.realtime);
+    println!(
+        "rehearse: {} mode{}, {} / {} / {} / {}, mass x{} inertia x{}, {} steps of {} s, prefix {}",
+        if realtime { "realtime" } else { "lockstep" },
+        if realtime { format!(" at time scale {}", cli.time_scale) } else { String::new() },
+        config.controller.formulation.name(),
+        config.controller.vertices.name(),
+        cli.solver.map_or("clarabel", |s| s.name()),
+        match b.gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" },
+        cli.mass_scale,
+        cli.inertia_scale,
+        config.simulation.steps(),
+        config.simulation.period_s,
+        b.prefix,
+    );
+    if let Some(h) = b.hosts {
+        println!("rehearse: two hosts: {}; prefixes {} (A: plant) and {} (B: controller)", h.describe(), b.plant_prefix, b.ctl_prefix);
+    }
+    if let Some(f) = cli.fault {
+        println!(
+            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, README *Faults*)",
+            f.name(),
+            cli.fault_step,
+            if cli.fault_every > 0 { format!(" every {}", cli.fault_every) } else { String::new() },
+            if b.fault_ms > 0.0 { format!(", {} ms", b.fault_ms) } else { String::new() },
+            b.derived.plant_detect_bound_ms(realtime),
+            b.derived.controller_detect_bound_ms()
+        );
+    }
+}
+
+/// Where the merged timing comes from: the last plant's and controller's summaries and
+/// folders, and the run's folder the histograms are copied into.
+struct Sources<'a> {
+    realtime: bool,
+    plant_sum: &'a Value,
+    ctl_sum: &'a Value,
+    plant_dir: &'a Path,
+    ctl_dir: &'a Path,
+    out: &'a Path,
+}
+
+/// timing.json's figures (without the bridges'), with each one's histograms copied next to
+/// it; a histogram that cannot be copied is a problem of the run.
+fn merged_timing(src: &Sources<'_>, problems: &mut Vec<String>) -> Map<String, Value> {
+    let mut timing = Map::new();
+    for (name, from) in TIMING {
+        if !src.realtime && matches!(name, "wakeup_jitter_us" | "period_us") {
+            continue;
+        }
+        let (sum, dir) = if from == "plant" { (src.plant_sum, src.plant_dir) } else { (src.ctl_sum, src.ctl_dir) };
+        timing.insert(name.into(), get(sum, name));
+        for file in [format!("{name}.hist.txt"), format!("{name}.hgrm")] {
+            if let Err(e) = fs::copy(dir.join(&file), src.out.join(&file)) {
+                problems.push(format!("{}: {e}", dir.join(&file).display()));
+            }
+        }
+    }
+    if src.realtime {
+        timing.insert("wall_period_us".into(), get(src.plant_sum, "wall_period_us"));
+        timing.insert("deadline_margin_us".into(), get(src.plant_sum, "deadline_margin_us"));
+    }
+    timing
+}
+
+/// The launcher's exit code: 128 + n after signal n; when a process failed or an output is
+/// missing, 2 if a process refused its input (exit 2), 5 if the controller's outside-design
+/// check stopped it (exit 5, "a check failed"), else 1; 5 when a criterion failed; else 0.
+/// `codes`: each process's exit code (`None`: killed by a signal or still unknown).
+fn exit_code(signalled: Option<i32>, ran_clean: bool, codes: &[Option<i32>], criteria_failed: bool) -> u8 {
+    let exited = |code: i32| codes.contains(&Some(code));
+    if let Some(sig) = signalled {
+        (128 + sig).clamp(0, 255) as u8
+    } else if !ran_clean {
+        if exited(2) {
+            2
+        } else if exited(i32::from(EXIT_CRITERIA_FAILED)) {
+            EXIT_CRITERIA_FAILED
+        } else {
+            1
+        }
+    } else if criteria_failed {
+        EXIT_CRITERIA_FAILED
+    } else {
+        0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exit_code_puts_a_signal_first_then_refused_input_then_a_failed_check() {
+        assert_eq!(exit_code(Some(15), false, &[Some(2)], true), 143);
+        assert_eq!(exit_code(None, false, &[Some(0), Some(2)], true), 2);
+        assert_eq!(exit_code(None, false, &[Some(0), Some(5)], false), EXIT_CRITERIA_FAILED);
+        assert_eq!(exit_code(None, false, &[None, Some(1)], false), 1);
+        assert_eq!(exit_code(None, true, &[None, Some(0)], true), EXIT_CRITERIA_FAILED);
+        assert_eq!(exit_code(None, true, &[Some(0), Some(0)], false), 0);
+    }
+
+    #[test]
+    fn the_default_budget_is_a_fraction_of_the_wall_period_when_synchronous() {
+        let config = shared::config::Config::default();
+        let period_ms = config.simulation.period_s * 1e3;
+        assert_eq!(default_budget_ms(&config, false, GainUpdate::Sync, 1.0), None);
+        let sync = default_budget_ms(&config, true, GainUpdate::Sync, 100.0).unwrap();
+        assert!((sync - config.controller.solve_budget_fraction * period_ms / 100.0).abs() < 1e-12, "{sync}");
+        assert_eq!(default_budget_ms(&config, true, GainUpdate::Async, 100.0), Some(1000.0));
+        assert_eq!(default_budget_ms(&config, true, GainUpdate::Async, 0.1), Some(10.0 * period_ms / 0.1));
+    }
 }
