@@ -489,3 +489,71 @@ fn hot_path_does_not_allocate_block() {
 fn hot_path_does_not_allocate_spin_then_block() {
     ping_pong_without_allocation(WaitMode::SpinThenBlock { spin_us: 50 });
 }
+
+/// Waits drain the listener after a wake-up and before a poll only when a sample was taken
+/// without a drain: whatever mix of looks without a wait (`try_state`), samples already there
+/// and samples that arrive while the wait blocks, no wait misses its sample (each is received
+/// long before its timeout), and a wait in the drained steady state is not woken for nothing
+/// more often than for samples.
+#[test]
+fn no_wait_misses_a_sample_however_the_last_one_was_taken() {
+    let dom = domain("drain");
+    let cfg = dom.0.clone();
+    let cfg2 = cfg.clone();
+    let (go_tx, go_rx) = std::sync::mpsc::channel::<(u64, u64)>();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
+    let run = new_run_id();
+    // the plant publishes seq after delay_us, on request
+    let plant = std::thread::spawn(move || {
+        let mut plant = PlantEndpoint::new(&cfg2).unwrap();
+        ready_tx.send(()).unwrap();
+        while let Ok((seq, delay_us)) = go_rx.recv() {
+            std::thread::sleep(Duration::from_micros(delay_us));
+            plant.publish_state(&state(run, seq)).unwrap();
+        }
+    });
+    ready_rx.recv().unwrap();
+    let mut ctl = ControllerEndpoint::new(&cfg).unwrap();
+    assert!(ctl.wait_for_plant(LONG).unwrap());
+    let rounds = 300u64;
+    let (mut waited, mut received_by_wait) = (0u64, 0u64);
+    let wakeups_before = ctl.stats().wakeups;
+    for seq in 0..rounds {
+        // by turns: a sample that arrives while the wait blocks, one already there when the
+        // wait starts, and one taken by a look without a wait (its notification left behind)
+        match seq % 3 {
+            0 => {
+                go_tx.send((seq, 300)).unwrap();
+                let t0 = Instant::now();
+                let s = expect_received(ctl.wait_state(LONG).unwrap());
+                assert!(t0.elapsed() < Duration::from_secs(2), "seq {seq}: {:?}", t0.elapsed());
+                assert_eq!(s.seq, seq);
+                waited += 1;
+                received_by_wait += 1;
+            }
+            1 => {
+                go_tx.send((seq, 0)).unwrap();
+                let s = expect_received(ctl.wait_state(LONG).unwrap());
+                assert_eq!(s.seq, seq);
+                received_by_wait += 1;
+            }
+            _ => {
+                go_tx.send((seq, 0)).unwrap();
+                let t0 = Instant::now();
+                let s = loop {
+                    if let Some(s) = ctl.try_state().unwrap() {
+                        break s;
+                    }
+                    assert!(t0.elapsed() < Duration::from_secs(2), "seq {seq} never arrived");
+                    std::thread::yield_now();
+                };
+                assert_eq!(s.seq, seq);
+            }
+        }
+    }
+    drop(go_tx);
+    plant.join().unwrap();
+    let wakeups = ctl.stats().wakeups - wakeups_before;
+    assert_eq!(received_by_wait, rounds - rounds / 3);
+    assert!(wakeups <= 2 * received_by_wait, "{wakeups} wake-ups for {received_by_wait} samples received by a wait ({waited} of them blocked)");
+}
