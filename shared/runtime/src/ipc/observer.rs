@@ -116,22 +116,29 @@ impl ObserverEndpoint {
     /// wait. A reader slower than the loop loses the oldest samples (safe overflow): the
     /// sequence numbers show the gap.
     pub fn wait(&mut self, timeout: Duration, sink: &mut dyn FnMut(Observed, u64)) -> Result<usize, IpcError> {
-        // order matters: drain notifications, then look for data, then block
-        self.drain_events()?;
+        // Look, block, then drain the listeners that rang, then look again. No drain before
+        // the poll (as in the endpoints' wait): a notification left from samples already
+        // taken only wakes the poll once more, while a drain costs one or two receive calls
+        // per listener even when nothing is pending.
         let mut n = self.take_pending(sink)?;
         if n > 0 {
             return Ok(n);
         }
-        self.poll(timeout)?;
-        self.drain_events()?;
+        let rang = self.poll(timeout)?;
+        self.drain_events(rang)?;
         n += self.take_pending(sink)?;
         Ok(n)
     }
 
-    fn drain_events(&mut self) -> Result<(), IpcError> {
+    /// Empties the listeners that rang (`[state, torque]`) and resets their "notified" state.
+    fn drain_events(&mut self, rang: [bool; 2]) -> Result<(), IpcError> {
         if let Some((state, torque)) = &self.listeners {
-            state.try_wait(|_| {}).map_err(IpcError::Listen)?;
-            torque.try_wait(|_| {}).map_err(IpcError::Listen)?;
+            if rang[0] {
+                state.try_wait(|_| {}).map_err(IpcError::Listen)?;
+            }
+            if rang[1] {
+                torque.try_wait(|_| {}).map_err(IpcError::Listen)?;
+            }
         }
         Ok(())
     }
@@ -150,8 +157,8 @@ impl ObserverEndpoint {
     }
 
     /// `ppoll` on both listeners' descriptors (see the module docs of [`super`] for why not
-    /// iceoryx2's own timed waits).
-    fn poll(&mut self, timeout: Duration) -> Result<(), IpcError> {
+    /// iceoryx2's own timed waits); which of them (`[state, torque]`) are readable.
+    fn poll(&mut self, timeout: Duration) -> Result<[bool; 2], IpcError> {
         // polling: no descriptor, ppoll only sleeps
         // SAFETY: the descriptors are owned by the listeners, which outlive this call.
         let fds = self.listeners.as_ref().map_or([-1, -1], |(s, t)| unsafe { [s.file_descriptor().native_handle(), t.file_descriptor().native_handle()] });
@@ -161,7 +168,8 @@ impl ObserverEndpoint {
         // SAFETY: two valid pollfds, a valid timespec, no signal mask change.
         let rc = unsafe { libc::ppoll(pfds.as_mut_ptr(), pfds.len() as libc::nfds_t, &ts, core::ptr::null()) };
         if rc >= 0 {
-            return Ok(());
+            // POLLIN, or POLLERR / POLLHUP: either way a drain tells
+            return Ok(pfds.map(|p| p.fd >= 0 && p.revents != 0));
         }
         match std::io::Error::last_os_error().raw_os_error().unwrap_or(0) {
             libc::EINTR => Err(IpcError::Interrupted),
