@@ -396,8 +396,9 @@ pub fn verify(data: &ProblemData, s: &LmiSolution, tolerance: f64) -> Verificati
     let mut worst = (f64::INFINITY, 0usize);
     if finite {
         // static sizes: no allocation on the control path
+        // a NaN eigenvalue (non-finite data) is the worst and stays so: never skipped
         let mut consider = |b: usize, lambda: f64| {
-            if lambda < worst.0 {
+            if !worst.0.is_nan() && (lambda.is_nan() || lambda < worst.0) {
                 worst = (lambda, b);
             }
         };
@@ -552,6 +553,29 @@ pub(crate) mod tests {
         let mut singular = s;
         singular.q = Matrix5::zeros();
         assert!(singular.gain().is_none());
+    }
+
+    /// Data that is not finite (a NaN or infinite error, bound or model) never yields an
+    /// accepted solution, by either check: a NaN eigenvalue is the worst, not ignored.
+    #[test]
+    fn non_finite_data_is_never_accepted() {
+        use crate::solver::LmiSolver;
+        let mut ipm = crate::ipm::IpmSolver::new(crate::ipm::IpmSettings::default());
+        let raw = ipm.solve(&sample_data(2), None);
+        let s = LmiSolution::from_x(&raw.x);
+        assert!(verify(&sample_data(2), &s, 1e-7).accepted && accepts(&sample_data(2), &s, 1e-7), "{raw:?}");
+        for bad in [f64::NAN, f64::INFINITY] {
+            let mut cases = vec![sample_data(2), sample_data(2), sample_data(2), sample_data(2)];
+            cases[0].e[1] = bad;
+            cases[1].u_tilde_max = bad;
+            cases[2].vertices[1].a[(2, 3)] = bad;
+            cases[3].r_sqrt[(0, 0)] = bad;
+            for (i, d) in cases.iter().enumerate() {
+                let v = verify(d, &s, 1e-7);
+                assert!(!v.accepted, "case {i} with {bad}: verify accepted {v:?}");
+                assert!(!accepts(d, &s, 1e-7), "case {i} with {bad}: accepts accepted");
+            }
+        }
     }
 
     #[test]
