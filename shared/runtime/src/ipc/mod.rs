@@ -96,8 +96,6 @@ use iceoryx2::prelude::*;
 use shared::contract::{PrefixError, ServiceNames};
 use crate::iox_domain;
 
-/// The iceoryx2 service flavour used for all ports (inter-process, single-threaded ports).
-
 mod endpoints;
 mod link;
 mod observer;
@@ -111,6 +109,8 @@ pub use observer::{Observed, ObserverEndpoint};
 use scanner::cleanup_dead_nodes_forcing;
 use services::setup_err;
 
+/// The iceoryx2 service type of every port: `ipc`, the one the Python and C bindings open (its
+/// Unix datagram event is the only bounded blocking wait 0.10 offers; docs/measurements.md).
 type Svc = ipc::Service;
 
 // The services' settings are the contract's (`shared::contract::qos`, one source for the Rust
