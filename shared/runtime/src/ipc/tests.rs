@@ -418,13 +418,13 @@ fn receive_side_does_not_allocate_and_publish_allocates_once() {
     }
 }
 
-/// The child half of the test below, run in a process of its own (this test binary
-/// re-executed): holds a controller endpoint on the prefix it is given until it is killed.
-#[test]
-#[ignore = "the child process of a_killed_peer_is_found_by_the_scanner_thread_not_the_waiting_one, which runs it"]
-fn child_holds_a_controller_until_killed() {
-    let prefix = std::env::var("LABMATE_IPC_TEST_CHILD_PREFIX").expect("run only as the child of the test that sets LABMATE_IPC_TEST_CHILD_PREFIX");
-    let _ctl = ControllerEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+/// The variable that makes the test below its own child process.
+const CHILD_PREFIX_VAR: &str = "LABMATE_IPC_TEST_CHILD_PREFIX";
+
+/// The child role of the test below (this test binary re-executed with `CHILD_PREFIX_VAR`):
+/// holds a controller endpoint on the prefix it is given until it is killed.
+fn hold_a_controller_until_killed(prefix: &str) {
+    let _ctl = ControllerEndpoint::new(&IpcConfig::new(prefix).unwrap()).unwrap();
     println!("child ready");
     use std::io::Write;
     std::io::stdout().flush().unwrap();
@@ -437,12 +437,15 @@ fn child_holds_a_controller_until_killed() {
 #[test]
 fn a_killed_peer_is_found_by_the_scanner_thread_not_the_waiting_one() {
     use std::io::BufRead;
+    if let Ok(prefix) = std::env::var(CHILD_PREFIX_VAR) {
+        return hold_a_controller_until_killed(&prefix);
+    }
     let dom = domain("killed");
     let mut cfg = dom.0.clone();
     cfg.liveness_check_interval = Duration::ZERO;
     let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "ipc::tests::child_holds_a_controller_until_killed", "--ignored", "--nocapture", "--test-threads", "1"])
-        .env("LABMATE_IPC_TEST_CHILD_PREFIX", &cfg.prefix)
+        .args(["--exact", "ipc::tests::a_killed_peer_is_found_by_the_scanner_thread_not_the_waiting_one", "--nocapture", "--test-threads", "1"])
+        .env(CHILD_PREFIX_VAR, &cfg.prefix)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
