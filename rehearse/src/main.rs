@@ -209,98 +209,206 @@ fn push_or_stop(procs: &mut Vec<Proc>, started: Result<Proc, Fail>) -> Result<()
     }
 }
 
-/// One rehearsal from the command line to its exit code: set up (validate, claim --out,
-/// certificates, command lines), start, supervise, merge and report. Still one piece because
-/// the set-up's locals (prefixes, directories, host wrappers, spawn closures) are what the start,
-/// the crash scenarios and the merge use; the pure parts live beside it (`args`, `summary`,
-/// `screen`, `figures`; below: the default budget, the banner, the merged timing, the exit
-/// code), and a struct for the resolved set-up would be the next split.
+/// One rehearsal from the command line to its exit code: set up, start and supervise, merge
+/// and report.
 fn rehearse(cli: &Cli) -> Result<u8, Fail> {
-    let config = resolve(cli)?;
-    let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
-    let argv: Vec<String> = std::env::args().collect();
-    let provenance = provenance::Provenance::collect(&format!("rehearse {}", env!("CARGO_PKG_VERSION")), &argv, std::time::SystemTime::now());
-    let rt_check = runtime::rt::RtArgs { cpu: cli.plant_cpu, fifo_priority: cli.fifo_priority.map(|p| p.saturating_add(1).min(99)), mlockall: false, strict_rt: false };
-    rt_check.validate().map_err(|e| bad(format!("plant {e}")))?;
-    runtime::rt::RtArgs { cpu: cli.controller_cpu, fifo_priority: cli.fifo_priority, mlockall: false, strict_rt: false }
-        .validate()
-        .map_err(|e| bad(format!("controller {e}")))?;
-    let (controller_bin, plant_bin, bridge_bin) = locate_binaries(cli.two_host.is_some(), cli.record.is_some())?;
-    let recorder_bin = controller_bin.with_file_name("recorder");
-    if cli.record.is_some() && !recorder_bin.is_file() {
-        return Err(Fail::Failed(format!("--record: the recorder binary is missing at {} (build it with `cargo build --release -p recorder`)", recorder_bin.display())));
-    }
-    let prefix = cli.prefix.clone().unwrap_or_else(default_prefix);
-    // two hosts: each half on its own prefix, so nothing crosses by shared memory
-    let (plant_prefix, ctl_prefix) = match cli.two_host {
-        Some(_) => (format!("{prefix}a"), format!("{prefix}b")),
-        None => (prefix.clone(), prefix.clone()),
-    };
-    let ipc_of = |p: &str| IpcConfig::new(p).and_then(|c| c.with_root_from(None, &config)).map_err(|e| bad(format!("--prefix: {e}")));
-    let mut ipcs = vec![ipc_of(&plant_prefix)?];
-    if ctl_prefix != plant_prefix {
-        ipcs.push(ipc_of(&ctl_prefix)?);
-    }
-    // Claimed before anything in it is removed or written: a second rehearsal on the same
-    // --out is refused instead of deleting the live one's records.
-    let out_claim = outputs::claim(cli)?;
-    let out = out_claim.path();
-    // two hosts: the bridges' certificates, made for this run
-    let tls_dir = out.join("tls");
-    let security = match (&cli.two_host, &bridge_bin) {
-        (Some(_), Some(bin)) => Some(Security::prepare(bin, &tls_dir, &format!("rh{}", std::process::id()), cli.two_host_insecure)?),
-        _ => None,
-    };
-    let hosts = match (cli.two_host, &security) {
-        (Some(kind), Some(sec)) => Some(Hosts::new(kind, sec)?),
-        _ => None,
-    };
-    if cli.fault == Some(Scenario::LinkCut) && hosts.as_ref().is_some_and(|h| h.veth.is_none()) {
-        let why = hosts.as_ref().and_then(|h| h.fallback.clone()).unwrap_or_default();
-        return Err(bad(format!("--fault link-cut: needs network namespaces (a veth to cut), and here {why}")));
-    }
-    let wrapper = |host: Host| hosts.as_ref().map_or_else(Vec::new, |h| h.wrapper(host));
-    let (wrap_a, wrap_b) = (wrapper(Host::A), wrapper(Host::B));
-    let realtime = cli.realtime();
-    let derived = Derived::new(&config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
-    let fault_ms = cli.fault_ms.unwrap_or_else(|| cli.fault.map_or(0.0, |f| f.default_ms(derived.wall_period_ms)));
-    let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
-    let budget_ms = cli.solve_budget_ms.or_else(|| default_budget_ms(&config, realtime, gain_update, cli.time_scale));
+    let set_up = SetUp::new(cli)?;
+    set_up.print_banner();
+    let ran = start_and_supervise(&set_up)?;
+    merge_and_report(&set_up, ran)
+}
 
-    let (plant_dir, ctl_dir) = (out.join("plant"), out.join("controller"));
+/// Everything decided before a process starts: the validated options, the resolved
+/// configuration (written to `DIR/config.toml`), the claimed output folder, the binaries,
+/// prefixes, host wrappers, directories and both processes' command lines.
+struct SetUp<'a> {
+    cli: &'a Cli,
+    config: shared::config::Config,
+    config_path: PathBuf,
+    config_toml: String,
+    criteria: Vec<criteria::Criterion>,
+    provenance: provenance::Provenance,
+    controller_bin: PathBuf,
+    plant_bin: PathBuf,
+    bridge_bin: Option<PathBuf>,
+    recorder_bin: PathBuf,
+    prefix: String,
+    plant_prefix: String,
+    ctl_prefix: String,
+    // (fields drop in this order: the hosts' network namespaces first, the --out claim last)
+    hosts: Option<Hosts>,
+    security: Option<Security>,
+    out_claim: runtime::files::OutDir,
+    ipcs: Vec<IpcConfig>,
+    wrap_a: Vec<String>,
+    wrap_b: Vec<String>,
+    realtime: bool,
+    derived: Derived,
+    fault_ms: f64,
+    gain_update: GainUpdate,
+    plant_dir: PathBuf,
+    ctl_dir: PathBuf,
+    plant_args: Vec<String>,
+    ctl_args: Vec<String>,
+    steps: usize,
+}
+
+/// What the start and the supervision leave for the merge.
+struct Ran {
+    procs: Vec<Proc>,
+    signalled: Option<i32>,
+    crash_report: Option<supervise::CrashReport>,
+    recording: Option<Value>,
+    wall_s: f64,
+}
+
+/// `args` with `--out dir` appended.
+fn with_out(args: &[String], dir: &Path) -> Vec<String> {
+    let mut a = args.to_vec();
+    a.extend(["--out".into(), dir.display().to_string()]);
+    a
+}
+
+impl<'a> SetUp<'a> {
+    /// Validates, claims --out (before anything in it is removed or written), prepares the
+    /// two-host certificates and wrappers, writes the resolved configuration and derives the
+    /// command lines.
+    fn new(cli: &'a Cli) -> Result<SetUp<'a>, Fail> {
+        let config = resolve(cli)?;
+        let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
+        let argv: Vec<String> = std::env::args().collect();
+        let provenance = provenance::Provenance::collect(&format!("rehearse {}", env!("CARGO_PKG_VERSION")), &argv, std::time::SystemTime::now());
+        let rt_check = runtime::rt::RtArgs { cpu: cli.plant_cpu, fifo_priority: cli.fifo_priority.map(|p| p.saturating_add(1).min(99)), mlockall: false, strict_rt: false };
+        rt_check.validate().map_err(|e| bad(format!("plant {e}")))?;
+        runtime::rt::RtArgs { cpu: cli.controller_cpu, fifo_priority: cli.fifo_priority, mlockall: false, strict_rt: false }
+            .validate()
+            .map_err(|e| bad(format!("controller {e}")))?;
+        let (controller_bin, plant_bin, bridge_bin) = locate_binaries(cli.two_host.is_some(), cli.record.is_some())?;
+        let recorder_bin = controller_bin.with_file_name("recorder");
+        if cli.record.is_some() && !recorder_bin.is_file() {
+            return Err(Fail::Failed(format!("--record: the recorder binary is missing at {} (build it with `cargo build --release -p recorder`)", recorder_bin.display())));
+        }
+        let prefix = cli.prefix.clone().unwrap_or_else(default_prefix);
+        // two hosts: each half on its own prefix, so nothing crosses by shared memory
+        let (plant_prefix, ctl_prefix) = match cli.two_host {
+            Some(_) => (format!("{prefix}a"), format!("{prefix}b")),
+            None => (prefix.clone(), prefix.clone()),
+        };
+        let ipc_of = |p: &str| IpcConfig::new(p).and_then(|c| c.with_root_from(None, &config)).map_err(|e| bad(format!("--prefix: {e}")));
+        let mut ipcs = vec![ipc_of(&plant_prefix)?];
+        if ctl_prefix != plant_prefix {
+            ipcs.push(ipc_of(&ctl_prefix)?);
+        }
+        // Claimed before anything in it is removed or written: a second rehearsal on the same
+        // --out is refused instead of deleting the live one's records.
+        let out_claim = outputs::claim(cli)?;
+        let out = out_claim.path();
+        // two hosts: the bridges' certificates, made for this run
+        let tls_dir = out.join("tls");
+        let security = match (&cli.two_host, &bridge_bin) {
+            (Some(_), Some(bin)) => Some(Security::prepare(bin, &tls_dir, &format!("rh{}", std::process::id()), cli.two_host_insecure)?),
+            _ => None,
+        };
+        let hosts = match (cli.two_host, &security) {
+            (Some(kind), Some(sec)) => Some(Hosts::new(kind, sec)?),
+            _ => None,
+        };
+        if cli.fault == Some(Scenario::LinkCut) && hosts.as_ref().is_some_and(|h| h.veth.is_none()) {
+            let why = hosts.as_ref().and_then(|h| h.fallback.clone()).unwrap_or_default();
+            return Err(bad(format!("--fault link-cut: needs network namespaces (a veth to cut), and here {why}")));
+        }
+        let wrapper = |host: Host| hosts.as_ref().map_or_else(Vec::new, |h| h.wrapper(host));
+        let (wrap_a, wrap_b) = (wrapper(Host::A), wrapper(Host::B));
+        let realtime = cli.realtime();
+        let derived = Derived::new(&config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
+        let fault_ms = cli.fault_ms.unwrap_or_else(|| cli.fault.map_or(0.0, |f| f.default_ms(derived.wall_period_ms)));
+        let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
+        let budget_ms = cli.solve_budget_ms.or_else(|| default_budget_ms(&config, realtime, gain_update, cli.time_scale));
+
+        let (plant_dir, ctl_dir) = (out.join("plant"), out.join("controller"));
+        for d in [&plant_dir, &ctl_dir] {
+            fs::create_dir_all(d).map_err(|e| Fail::Failed(format!("--out {}: {e}", d.display())))?;
+        }
+        // Both processes read the one resolved configuration (file + overrides), kept with the run.
+        let config_path = out.join("config.toml");
+        let config_toml = config.to_toml();
+        runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail::Failed(e.to_string()))?;
+        let resolved = args::Resolved { config_path: &config_path, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, realtime, gain_update, budget_ms, fault_ms, derived: &derived };
+        let (plant_args, ctl_args) = args::process_args(cli, &resolved);
+        let steps = config.simulation.steps();
+        Ok(SetUp {
+            cli,
+            config,
+            config_path,
+            config_toml,
+            criteria,
+            provenance,
+            controller_bin,
+            plant_bin,
+            bridge_bin,
+            recorder_bin,
+            prefix,
+            plant_prefix,
+            ctl_prefix,
+            ipcs,
+            out_claim,
+            security,
+            hosts,
+            wrap_a,
+            wrap_b,
+            realtime,
+            derived,
+            fault_ms,
+            gain_update,
+            plant_dir,
+            ctl_dir,
+            plant_args,
+            ctl_args,
+            steps,
+        })
+    }
+
+    fn out(&self) -> &Path {
+        self.out_claim.path()
+    }
+
+    fn print_banner(&self) {
+        print_banner(&Banner {
+            cli: self.cli,
+            config: &self.config,
+            realtime: self.realtime,
+            gain_update: self.gain_update,
+            prefix: &self.prefix,
+            plant_prefix: &self.plant_prefix,
+            ctl_prefix: &self.ctl_prefix,
+            hosts: self.hosts.as_ref(),
+            fault_ms: self.fault_ms,
+            derived: &self.derived,
+        });
+        let _ = std::io::stdout().flush();
+    }
+}
+
+/// Starts the recorder (first, so the recording holds every sample), the bridges, the two
+/// processes in the asked order, and supervises them until they end, running the crash
+/// scenario's kill and restart (the restarted process writes to `DIR/<role>.2`).
+fn start_and_supervise(s: &SetUp<'_>) -> Result<Ran, Fail> {
+    let (cli, out) = (s.cli, s.out());
+    let (plant_dir, ctl_dir) = (&s.plant_dir, &s.ctl_dir);
     let (plant_dir2, ctl_dir2) = (out.join("plant.2"), out.join("controller.2"));
     let (bridge_a_dir, bridge_b_dir, bridge_a_dir2) = (out.join(PLANT_SIDE), out.join(CONTROLLER_SIDE), out.join(format!("{PLANT_SIDE}.2")));
-    for d in [&plant_dir, &ctl_dir] {
-        fs::create_dir_all(d).map_err(|e| Fail::Failed(format!("--out {}: {e}", d.display())))?;
-    }
-    // Both processes read the one resolved configuration (file + overrides), kept with the run.
-    let config_path = out.join("config.toml");
-    let config_toml = config.to_toml();
-    runtime::files::replace_file(&config_path, &config_toml).map_err(|e| Fail::Failed(e.to_string()))?;
-    let resolved = args::Resolved { config_path: &config_path, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, realtime, gain_update, budget_ms, fault_ms, derived: &derived };
-    let (plant_args, ctl_args) = args::process_args(cli, &resolved);
-    let with_out = |args: &[String], dir: &Path| -> Vec<String> {
-        let mut a = args.to_vec();
-        a.extend(["--out".into(), dir.display().to_string()]);
-        a
-    };
-
-    let steps = config.simulation.steps();
-    print_banner(&Banner { cli, config: &config, realtime, gain_update, prefix: &prefix, plant_prefix: &plant_prefix, ctl_prefix: &ctl_prefix, hosts: hosts.as_ref(), fault_ms, derived: &derived });
-    let _ = std::io::stdout().flush();
-
-    // the recorder first, so the recording holds every sample; the plant's side in two hosts
+    // the plant's side in two hosts
     let recorder = match &cli.record {
         Some(file) => Some(record::Recorder::start(&record::RecordSpec {
-            program: &recorder_bin,
+            program: &s.recorder_bin,
             file,
             out: &out.join("recorder"),
-            prefix: &plant_prefix,
-            config: &config_path,
+            prefix: &s.plant_prefix,
+            config: &s.config_path,
             meta: vec![
                 format!("rehearse_command_line={}", std::env::args().collect::<Vec<_>>().join(" ")),
-                format!("plant_command_line={} {}", plant_bin.display(), with_out(&plant_args, &plant_dir).join(" ")),
-                format!("controller_command_line={} {}", controller_bin.display(), with_out(&ctl_args, &ctl_dir).join(" ")),
+                format!("plant_command_line={} {}", s.plant_bin.display(), with_out(&s.plant_args, plant_dir).join(" ")),
+                format!("controller_command_line={} {}", s.controller_bin.display(), with_out(&s.ctl_args, ctl_dir).join(" ")),
             ],
         })?),
         None => None,
@@ -309,14 +417,14 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     let start = |role: &'static str, instance: u32, wrapper: &[String], program: &Path, args: &[String], out: &Path| {
         launch(&Launch { role, instance, wrapper, program, args, out, service: false })
     };
-    let spawn_plant = || start("plant", 1, &wrap_a, &plant_bin, &with_out(&plant_args, &plant_dir), &plant_dir);
-    let spawn_ctl = || start("controller", 1, &wrap_b, &controller_bin, &with_out(&ctl_args, &ctl_dir), &ctl_dir);
+    let spawn_plant = || start("plant", 1, &s.wrap_a, &s.plant_bin, &with_out(&s.plant_args, plant_dir), plant_dir);
+    let spawn_ctl = || start("controller", 1, &s.wrap_b, &s.controller_bin, &with_out(&s.ctl_args, ctl_dir), ctl_dir);
     // the bridges first (in either order they find each other; first is just quicker)
     let loop_name = format!("rh{}", std::process::id());
     let spawn_bridge = |role: &'static str, instance: u32, out: &Path| -> Result<Proc, Fail> {
-        let (Some(h), Some(bin), Some(sec)) = (&hosts, &bridge_bin, &security) else { unreachable!("bridges only with --two-host") };
-        let (wrapper, pfx) = if role == PLANT_SIDE { (&wrap_a, &plant_prefix) } else { (&wrap_b, &ctl_prefix) };
-        let args = two_host::bridge_args(role, pfx, config.ipc.root_dir.as_deref(), &loop_name, &h.endpoint, cli.bridge_lease_ms, out, sec);
+        let (Some(h), Some(bin), Some(sec)) = (&s.hosts, &s.bridge_bin, &s.security) else { unreachable!("bridges only with --two-host") };
+        let (wrapper, pfx) = if role == PLANT_SIDE { (&s.wrap_a, &s.plant_prefix) } else { (&s.wrap_b, &s.ctl_prefix) };
+        let args = two_host::bridge_args(role, pfx, s.config.ipc.root_dir.as_deref(), &loop_name, &h.endpoint, cli.bridge_lease_ms, out, sec);
         launch(&Launch { role, instance, wrapper, program: bin, args: &args, out, service: true })
     };
     let delay = Duration::from_millis(cli.start_delay_ms);
@@ -326,7 +434,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         StartOrder::ControllerFirst => (&spawn_ctl, &spawn_plant),
     };
     let mut procs: Vec<Proc> = Vec::new();
-    if hosts.is_some() {
+    if s.hosts.is_some() {
         push_or_stop(&mut procs, spawn_bridge(PLANT_SIDE, 1, &bridge_a_dir))?;
         push_or_stop(&mut procs, spawn_bridge(CONTROLLER_SIDE, 1, &bridge_b_dir))?;
     }
@@ -337,16 +445,16 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
     // crash scenarios: the restarted process writes to DIR/<role>.2; a restarted plant
     // resumes from the killed one's last logged period
-    let mut plant_args2 = with_out(&plant_args, &plant_dir2);
+    let mut plant_args2 = with_out(&s.plant_args, &plant_dir2);
     plant_args2.extend(["--resume-from".into(), plant_dir.join("plant.csv").display().to_string()]);
-    let respawn_plant = || start("plant", 2, &wrap_a, &plant_bin, &plant_args2, &plant_dir2);
-    let respawn_ctl = || start("controller", 2, &wrap_b, &controller_bin, &with_out(&ctl_args, &ctl_dir2), &ctl_dir2);
+    let respawn_plant = || start("plant", 2, &s.wrap_a, &s.plant_bin, &plant_args2, &plant_dir2);
+    let respawn_ctl = || start("controller", 2, &s.wrap_b, &s.controller_bin, &with_out(&s.ctl_args, &ctl_dir2), &ctl_dir2);
     let respawn_bridge = || spawn_bridge(PLANT_SIDE, 2, &bridge_a_dir2);
-    let set_link = |up: bool| match hosts.as_ref().and_then(|h| h.veth.as_ref()) {
+    let set_link = |up: bool| match s.hosts.as_ref().and_then(|h| h.veth.as_ref()) {
         Some(v) => v.set_link(up),
         None => Err("no veth to cut".into()),
     };
-    let restart_after = Duration::from_secs_f64(fault_ms / 1e3);
+    let restart_after = Duration::from_secs_f64(s.fault_ms / 1e3);
     let crash = match cli.fault.map(|f| f.target()) {
         Some(Target::Kill(v)) => Some(Crash {
             disrupt: Disrupt::Kill {
@@ -373,15 +481,24 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         _ => None,
     };
     // generous: after the plant's final sample the controller only writes its outputs
-    let mut live = status::Live::new(vec![plant_dir.join("plant.csv"), plant_dir2.join("plant.csv")], steps as u64, cli.quiet);
+    let mut live = status::Live::new(vec![plant_dir.join("plant.csv"), plant_dir2.join("plant.csv")], s.steps as u64, cli.quiet);
     let (signalled, crash_report) = supervise(&mut procs, Duration::from_secs(30), crash, &mut live);
     let recording = recorder.map(record::Recorder::finish);
-    let wall_s = started.elapsed().as_secs_f64();
+    Ok(Ran { procs, signalled, crash_report, recording, wall_s: started.elapsed().as_secs_f64() })
+}
+
+/// Merges the processes' records into `DIR/summary.json`, `timing.json`, `trajectory.csv` and
+/// the figures, prints the report (and writes it to `report.md`), removes the one-off prefix's
+/// leftovers and decides the exit code. Still one piece because every output takes the
+/// summaries and problems gathered on the way; the pure parts are `summary`, `screen`,
+/// `merged_timing` and `exit_code`.
+fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
+    let (cli, out, realtime, config) = (s.cli, s.out(), s.realtime, &s.config);
+    let Ran { procs, signalled, crash_report, recording, wall_s } = ran;
     let of_role = |role: &str| procs.iter().filter(|p| p.role == role).collect::<Vec<&Proc>>();
     let (plants, ctls) = (of_role("plant"), of_role("controller"));
-    let final_plant_dir = plants.last().map_or(plant_dir.clone(), |p| p.out.clone());
-    let final_ctl_dir = ctls.last().map_or(ctl_dir.clone(), |p| p.out.clone());
-
+    let final_plant_dir = plants.last().map_or(s.plant_dir.clone(), |p| p.out.clone());
+    let final_ctl_dir = ctls.last().map_or(s.ctl_dir.clone(), |p| p.out.clone());
     // ---- merge ----
     let summary_of = |p: &Proc| -> Value {
         let mut v = read_json(&p.out.join("summary.json")).unwrap_or(Value::Null);
@@ -414,7 +531,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     };
 
     let bridge_runs = |role: &str| procs.iter().filter(|p| p.role == role).map(|p| two_host::BridgeRun { dir: &p.out, killed: p.killed_by_us }).collect::<Vec<_>>();
-    let bridge_merge = hosts.as_ref().map(|h| two_host::merge(h, cli.bridge_lease_ms, &bridge_runs(PLANT_SIDE), &bridge_runs(CONTROLLER_SIDE), &mut problems));
+    let bridge_merge = s.hosts.as_ref().map(|h| two_host::merge(h, cli.bridge_lease_ms, &bridge_runs(PLANT_SIDE), &bridge_runs(CONTROLLER_SIDE), &mut problems));
     let injection = merge::Injection {
         scenario: cli.fault.map(|f| f.name()),
         into: cli.fault.map(|f| match f.target() {
@@ -424,16 +541,16 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         }),
         step: cli.fault_step,
         every: cli.fault_every,
-        ms: fault_ms,
+        ms: s.fault_ms,
         crash: crash_report.as_ref(),
-        plant_detect_bound_ms: derived.plant_detect_bound_ms(realtime),
-        controller_detect_bound_ms: derived.controller_detect_bound_ms(),
+        plant_detect_bound_ms: s.derived.plant_detect_bound_ms(realtime),
+        controller_detect_bound_ms: s.derived.controller_detect_bound_ms(),
     };
     let (mut summary, faults) = summary::merged(&summary::Runs {
         cli,
         realtime,
-        gain_update,
-        prefix: &prefix,
+        gain_update: s.gain_update,
+        prefix: &s.prefix,
         procs: &procs,
         plants: &plants,
         ctls: &ctls,
@@ -444,7 +561,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         injection: &injection,
         recording: recording.as_ref(),
         wall_s,
-        bridges: hosts.is_some(),
+        bridges: s.hosts.is_some(),
     });
 
     let mut timing = merged_timing(&Sources { realtime, plant_sum: &plant_sum, ctl_sum: &ctl_sum, plant_dir: &final_plant_dir, ctl_dir: &final_ctl_dir, out }, &mut problems);
@@ -456,22 +573,22 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         let text = serde_json::to_string_pretty(v).map_err(|e| Fail::Failed(e.to_string()))? + "\n";
         runtime::files::replace_file(&out.join(name), &text).map_err(|e| Fail::Failed(e.to_string()))
     };
-    let verdicts = criteria::judge(&criteria, &Value::Object(summary.clone()), &Value::Object(timing.clone()));
+    let verdicts = criteria::judge(&s.criteria, &Value::Object(summary.clone()), &Value::Object(timing.clone()));
     summary.insert(
         "criteria".into(),
         verdicts.iter().map(|v| json!({"criterion": v.criterion.to_string(), "value": v.value, "pass": v.pass})).collect(),
     );
-    summary.insert("provenance".into(), json!(provenance));
+    summary.insert("provenance".into(), json!(s.provenance));
     summary.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
     timing.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
     write("summary.json", &summary)?;
     write("timing.json", &timing)?;
-    let plot_errors = if cli.no_plots { Vec::new() } else { draw(out, &final_plant_dir, &final_ctl_dir, realtime, &config) };
+    let plot_errors = if cli.no_plots { Vec::new() } else { draw(out, &final_plant_dir, &final_ctl_dir, realtime, config) };
 
     // ---- report: on stdout, and the same lines in report.md ----
     let screen = screen::report(&screen::Inputs {
         cli,
-        config: &config,
+        config,
         summary: &summary,
         timing: &timing,
         faults: &faults,
@@ -480,12 +597,12 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
         plants: &plants,
         ctls: &ctls,
         wall_s,
-        steps,
+        steps: s.steps,
         crash_report: crash_report.as_ref(),
-        hosts: hosts.as_ref(),
+        hosts: s.hosts.as_ref(),
         out,
         recording: recording.as_ref(),
-        config_path: &config_path,
+        config_path: &s.config_path,
         verdicts: &verdicts,
     });
     println!();
@@ -508,7 +625,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
 
     // leftovers of a one-off prefix (all processes have ended)
-    for ipc in &ipcs {
+    for ipc in &s.ipcs {
         if let Err(e) = ipc.remove_leftovers() {
             eprintln!("rehearse: cleaning iceoryx2 leftovers of {}: {e}", ipc.prefix);
         }
@@ -523,7 +640,7 @@ fn rehearse(cli: &Cli) -> Result<u8, Fail> {
     }
     let codes: Vec<Option<i32>> = procs.iter().map(|p| p.status.and_then(|s| s.code())).collect();
     let mut code = exit_code(signalled, ran_clean, &codes, !failed.is_empty());
-    let report = report_md::ReportMd { dir: out, exit_code: code, screen: &screen, verdicts: &verdicts, config_toml: &config_toml, provenance: &provenance };
+    let report = report_md::ReportMd { dir: out, exit_code: code, screen: &screen, verdicts: &verdicts, config_toml: &s.config_toml, provenance: &s.provenance };
     if let Err(e) = report_md::write(&report) {
         eprintln!("rehearse: {}: {e}", out.join("report.md").display());
         if matches!(code, 0 | EXIT_CRITERIA_FAILED) {
