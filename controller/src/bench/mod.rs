@@ -9,8 +9,8 @@
 //!   (spin and blocking waits), the same with the `recorder` attached, polling (its default)
 //!   and `--listen`, and without it again (the noise floor), alternated twelve times
 //!   (`recorder_p99_ratio`, docs/recording.md), and in
-//!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking) as
-//!   the baseline;
+//!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking, and
+//!   blocking paced at 1 kHz like the paced iceoryx2 rows) as the baseline;
 //! - with the IPM among the solvers: `ipm_warm_cold` (the raw solve, cold against warm
 //!   starts, on the same states), `ipm_phases_us` (where a solve's time goes, phase by phase,
 //!   and the caller's verification) and `ipm_kernels_ns` (its dense kernels one by one).
@@ -697,7 +697,13 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
             }
             say(format_args!("round trip unix socket ({wait}), {} samples", opts.round_trips));
             let path = std::env::temp_dir().join(format!("{prefix}{wait}.sock"));
-            round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips)?);
+            round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips, false)?);
+            if wait == "block" {
+                // the baseline of the paced rows: a waiter that sleeps between samples wakes
+                // from idle, which costs both transports more than back to back
+                say(format_args!("round trip unix socket ({wait}, paced at 1 kHz), {} samples", opts.round_trips.min(3000)));
+                round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips.min(3000), true)?);
+            }
         }
     }
     let report = BenchReport {

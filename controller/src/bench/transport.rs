@@ -234,7 +234,9 @@ pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
     }
 }
 
-pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usize) -> Result<RoundTrip, BenchError> {
+/// The baseline: the same round trip over a Unix stream socket; `paced` as in
+/// [`recorder_pair`] (one round trip per millisecond, as the paced iceoryx2 rows).
+pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usize, paced: bool) -> Result<RoundTrip, BenchError> {
     let _ = std::fs::remove_file(path);
     let listener = UnixListener::bind(path).map_err(BenchError::io(format!("bind {}", path.display())))?;
     let _child = ChildGuard(
@@ -251,7 +253,14 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     let mut back = [0u8; TORQUE_BYTES];
     let mut rec = LatencyRecorder::new(0);
     let warmup = 50;
+    let start = Instant::now();
     for i in 0..(n + warmup) {
+        if paced {
+            let slot = Duration::from_millis(i as u64);
+            if let Some(rest) = slot.checked_sub(start.elapsed()) {
+                std::thread::sleep(rest);
+            }
+        }
         let sent = mono_now_ns();
         write_all_spin(&mut stream, &out)?;
         read_exact_spin(&mut stream, &mut back)?;
@@ -261,7 +270,7 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     }
     drop(stream);
     let _ = std::fs::remove_file(path);
-    Ok(stats_row("unix-stream", wait, (STATE_BYTES, TORQUE_BYTES), &rec))
+    Ok(stats_row(if paced { "unix 1kHz" } else { "unix-stream" }, wait, (STATE_BYTES, TORQUE_BYTES), &rec))
 }
 
 fn write_all_spin(s: &mut UnixStream, buf: &[u8]) -> Result<(), BenchError> {
