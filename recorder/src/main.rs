@@ -206,6 +206,7 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     let mut told_runs: Vec<u64> = Vec::new();
     // (plant run, paced): the newest plant run and whether it is realtime (not LOCKSTEP)
     let mut mode: Option<(u64, bool)> = None;
+    let mut writer_kicked_ns = 0u64;
     // this thread only copies samples out of shared memory and stamps them (a few us per
     // wake-up); encoding and writing happen on the writer thread, at low priority
     let end = loop {
@@ -247,6 +248,12 @@ fn run(cli: &Cli) -> Result<End, Fail> {
             let _ = tx.send((o, recv_ns));
         };
         match endpoint.wait(wait, &mut sink) {
+            Ok(taken) if taken > 0 && mono_now_ns().saturating_sub(writer_kicked_ns) >= WRITER_TICK.as_nanos() as u64 => {
+                // the writer runs now, right after this look: in the loop's idle half-period
+                // when the rhythm is known, instead of at a phase of its own
+                writer_kicked_ns = mono_now_ns();
+                writer.thread().unpark();
+            }
             Ok(_) | Err(IpcError::Interrupted) => {}
             Err(e) => return Err(Fail::Ipc(e)),
         }
@@ -258,6 +265,7 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         }
     };
     drop(tx);
+    writer.thread().unpark();
     drop(endpoint);
     // the prefix's iceoryx2 leftovers, when the loop is gone too (else nothing is removed)
     let _ = ipc.remove_leftovers();
@@ -268,8 +276,12 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     }
 }
 
-/// How often the writer thread takes what the receiving thread has handed over.
+/// How often the receiving thread wakes the writer, at most (right after a look that took
+/// samples).
 const WRITER_TICK: Duration = Duration::from_millis(10);
+/// How long the writer waits for that before it looks on its own (no samples: the rates, the
+/// flush, the end).
+const WRITER_IDLE_TICK: Duration = Duration::from_millis(20);
 
 /// The writer thread's side: the file, the echo and the rates.
 struct Outputs {
@@ -296,11 +308,12 @@ impl Outputs {
                 eprintln!("recorder: warning: {e}; the writer runs at normal priority");
             }
         }
-        // on a tick, not woken per sample: the receiving thread's sends then never wake a
-        // thread, and this one runs WRITER_TICK apart instead of between the loop's samples
+        // woken by the receiving thread right after one of its looks (at most every
+        // WRITER_TICK), not per sample: then it runs where the receiving thread does, in the
+        // loop's idle half-period once the rhythm is known; on its own every WRITER_IDLE_TICK
         let mut open = true;
         while open {
-            std::thread::sleep(WRITER_TICK);
+            std::thread::park_timeout(WRITER_IDLE_TICK);
             loop {
                 match rx.try_recv() {
                     Ok((o, recv_ns)) => self.sample(&o, recv_ns)?,
