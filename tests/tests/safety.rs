@@ -529,6 +529,33 @@ fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
     assert_eq!(files_of_prefix(), Vec::<PathBuf>::new());
 }
 
+/// A management segment left empty by a process killed between creating and sizing it (which
+/// iceoryx2 0.10 waits on for ever when it creates a node) is removed once it is old enough:
+/// the next process of the prefix starts, and ends as it should.
+#[test]
+fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
+    let dir = TempDir::new("emptyseg");
+    let prefix = unique_prefix("es");
+    let out = run("plant", plant_cmd(&prefix, &dir.join("p1"), &["--controller-timeout-s", "0.2"]));
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    let iox = format!("lm{}_{prefix}_", prefix.len());
+    let seg = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
+        .expect("the plant's management segment");
+    // as a kill right after shm_open leaves it: there, but of size 0
+    std::fs::OpenOptions::new().write(true).truncate(true).open(&seg).unwrap();
+    assert_eq!(std::fs::metadata(&seg).unwrap().len(), 0);
+    let t = Instant::now();
+    let out = run("plant", plant_cmd(&prefix, &dir.join("p2"), &["--controller-timeout-s", "0.2"]));
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    // the removal waits for the segment to age (1 s), then the plant waits 0.2 s for a controller
+    assert!(t.elapsed() < Duration::from_secs(10), "the plant took {:?}", t.elapsed());
+    let _ = std::fs::remove_file(&seg);
+}
+
 /// The iceoryx2 root is per user and private; a root or shared-memory file another user
 /// could control is refused naming the option (exit 2). Parts need root (to make a directory
 /// and a file of another user); CI runs as root.

@@ -207,6 +207,13 @@ fn main() {
             let pong_cpu: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap_or(f64::NAN);
             if kind == "sock" {
                 let _ = std::fs::remove_file(&target);
+            } else {
+                // iceoryx2 keeps a prefix's management segment after its processes end
+                for e in std::fs::read_dir("/dev/shm").into_iter().flatten().filter_map(Result::ok) {
+                    if e.file_name().to_string_lossy().starts_with(target.as_str()) {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
             }
             println!(
                 "round {round} {kind:4}: round trip p50 {:6.1} p99 {:6.1} max {:7.1} us; CPU per round trip: pong {:7.1} us, ping {:6.1} us",

@@ -148,6 +148,40 @@ pub fn check_management_segment(prefix: &str, iox_prefix: &str) -> Result<(), Do
     }
 }
 
+/// Removes this user's management segments of the prefix that are still empty (size 0) after
+/// `min_age`, waiting at most that long for a younger one to grow or age. A process killed
+/// between creating the segment and sizing it leaves one that iceoryx2 0.10 waits on for ever
+/// when it creates a node (`posix_shared_memory::open_impl` retries a zero-size mapping
+/// without its timeout), so every later process of the prefix would hang at start-up. An empty
+/// segment is usable by no one, so it is removed whether or not nodes are alive; the age keeps
+/// a segment whose creator is sizing it right now. Returns how many were removed.
+pub fn remove_empty_management_segments(iox_prefix: &str, min_age: Duration) -> u64 {
+    let me = euid();
+    let mut removed = 0;
+    let started = std::time::Instant::now();
+    loop {
+        let empty: Vec<(PathBuf, Duration)> = management_segments(iox_prefix)
+            .into_iter()
+            .filter(|(_, m)| m.uid() == me && m.len() == 0)
+            .map(|(p, m)| (p, m.modified().ok().and_then(|t| t.elapsed().ok()).unwrap_or(Duration::ZERO)))
+            .collect();
+        let mut young = false;
+        for (path, age) in &empty {
+            if *age >= min_age || started.elapsed() >= min_age {
+                if std::fs::remove_file(path).is_ok() {
+                    removed += 1;
+                }
+            } else {
+                young = true;
+            }
+        }
+        if !young {
+            return removed;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 /// Narrows this user's management segments of the prefix to `0600` (iceoryx2 makes them
 /// `0666`), so another local user cannot overwrite the node counter.
 pub fn restrict_management_segment(iox_prefix: &str) {
