@@ -529,6 +529,17 @@ fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
     assert_eq!(files_of_prefix(), Vec::<PathBuf>::new());
 }
 
+/// The management segment in /dev/shm of a prefix a process has used.
+fn management_segment(prefix: &str) -> PathBuf {
+    let iox = format!("lm{}_{prefix}_", prefix.len());
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
+        .expect("the plant's management segment")
+}
+
 /// A management segment left empty by a process killed between creating and sizing it (which
 /// iceoryx2 0.10 waits on for ever when it creates a node) is removed once it is old enough:
 /// the next process of the prefix starts, and ends as it should.
@@ -538,13 +549,7 @@ fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
     let prefix = unique_prefix("es");
     let out = run("plant", plant_cmd(&prefix, &dir.join("p1"), &["--controller-timeout-s", "0.2"]));
     assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
-    let iox = format!("lm{}_{prefix}_", prefix.len());
-    let seg = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
-        .expect("the plant's management segment");
+    let seg = management_segment(&prefix);
     // as a kill right after shm_open leaves it: there, but of size 0
     std::fs::OpenOptions::new().write(true).truncate(true).open(&seg).unwrap();
     assert_eq!(std::fs::metadata(&seg).unwrap().len(), 0);
@@ -608,15 +613,9 @@ fn a_root_or_segment_another_user_controls_is_refused() {
     let prefix = unique_prefix("rt");
     let out = run("plant", plant_cmd(&prefix, &dir.join("p3"), &["--controller-timeout-s", "0.2"]));
     assert_eq!(out.status.code(), Some(3));
-    let iox = format!("lm{}_{prefix}_", prefix.len());
     // iceoryx2 keeps the segment after its processes ended (by design); hand it to nobody, as
     // if that user had created it first
-    let seg = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
-        .expect("the plant's management segment");
+    let seg = management_segment(&prefix);
     nobody(&seg);
     let out = run("plant", plant_cmd(&prefix, &dir.join("p4"), &["--controller-timeout-s", "0.2"]));
     let _ = std::fs::remove_file(&seg);
