@@ -186,10 +186,7 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
     let start = Instant::now();
     for seq in 0..(n + warmup) as u64 {
         if paced {
-            let slot = Duration::from_millis(seq);
-            if let Some(rest) = slot.checked_sub(start.elapsed()) {
-                std::thread::sleep(rest);
-            }
+            sleep_until_slot(start, seq);
         }
         let state = StateSample::new(run, seq, 0.0, [0.0; 5], 0);
         let sent = plant.publish_state(&state)?;
@@ -214,6 +211,13 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
         let _ = std::fs::remove_file(file);
     }
     Ok(true)
+}
+
+/// A paced round trip's pace: sample `k` is sent `k` ms after `start` (at once when late).
+fn sleep_until_slot(start: Instant, k: u64) {
+    if let Some(rest) = Duration::from_millis(k).checked_sub(start.elapsed()) {
+        std::thread::sleep(rest);
+    }
 }
 
 /// Zero-work controller for the round-trip figure: answers every state at once.
@@ -256,10 +260,7 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     let start = Instant::now();
     for i in 0..(n + warmup) {
         if paced {
-            let slot = Duration::from_millis(i as u64);
-            if let Some(rest) = slot.checked_sub(start.elapsed()) {
-                std::thread::sleep(rest);
-            }
+            sleep_until_slot(start, i as u64);
         }
         let sent = mono_now_ns();
         write_all_spin(&mut stream, &out)?;

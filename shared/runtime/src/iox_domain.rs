@@ -148,6 +148,12 @@ pub fn check_management_segment(prefix: &str, iox_prefix: &str) -> Result<(), Do
     }
 }
 
+/// How long ago a file was last modified (zero when that cannot be told, so it never counts as
+/// old).
+fn age(m: &std::fs::Metadata) -> Duration {
+    m.modified().ok().and_then(|t| t.elapsed().ok()).unwrap_or(Duration::ZERO)
+}
+
 /// Removes this user's management segments of the prefix that are still empty (size 0) after
 /// `min_age`, waiting at most that long for a younger one to grow or age. A process killed
 /// between creating the segment and sizing it leaves one that iceoryx2 0.10 waits on for ever
@@ -163,7 +169,7 @@ pub fn remove_empty_management_segments(iox_prefix: &str, min_age: Duration) -> 
         let empty: Vec<(PathBuf, Duration)> = management_segments(iox_prefix)
             .into_iter()
             .filter(|(_, m)| m.uid() == me && m.len() == 0)
-            .map(|(p, m)| (p, m.modified().ok().and_then(|t| t.elapsed().ok()).unwrap_or(Duration::ZERO)))
+            .map(|(p, m)| (p, age(&m)))
             .collect();
         let mut young = false;
         for (path, age) in &empty {
@@ -210,7 +216,7 @@ pub fn remove_stale_management_segments(config: &Config, iox_prefix: &str, min_a
     let me = euid();
     let mut removed = 0;
     for (path, m) in management_segments(iox_prefix) {
-        let old = m.modified().ok().and_then(|t| t.elapsed().ok()).is_some_and(|age| age >= min_age);
+        let old = age(&m) >= min_age;
         if m.uid() == me && old && std::fs::remove_file(&path).is_ok() {
             removed += 1;
         }
