@@ -591,12 +591,17 @@ fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
     let cs = l.json("controller/summary.json");
     assert!(u(&cs, "/faults/plant_lost") >= 1, "the controller did not see the plant gone: {cs}");
     let b = l.json("bridge-b/bridge_summary.json");
-    // the kill, then (at the end) the restarted bridge's stop
+    let a2 = l.json("bridge-a2/bridge_summary.json");
+    // The killed bridge went down and the restarted one (its own zenoh id) came up. Counts are
+    // lower bounds: a start-up on a loaded machine can outlast the 1 s lease once, which is a
+    // down and an up before any frame.
     assert!(u(&b, "/link/remote_bridge_downs") >= 1, "{b}");
-    assert_eq!(u(&b, "/link/remote_bridge_ups"), 2, "{b}");
+    assert!(u(&b, "/link/remote_bridge_ups") >= 2, "{b}");
+    let restarted = format!("plant-side bridge {} connected", a2["zenoh_id"].as_str().unwrap());
+    assert!(bb.log_text().contains(&restarted), "no {restarted:?} in:\n{}", bb.log_text());
+    // the first loss seen while frames were flowing is the kill
     let detect = b["link"]["loss_detect_ms"][0].as_f64().unwrap();
     assert!(detect < 500.0, "a killed bridge was noticed after {detect} ms");
-    let a2 = l.json("bridge-a2/bridge_summary.json");
     assert!(u(&a2, "/frames/published") >= 100, "{a2}");
     // the killed bridge left its last checkpoint (at most 1 s old; it had forwarded for > 3 s)
     let a = l.json("bridge-a/bridge_summary.json");
