@@ -532,12 +532,15 @@ impl<R: LocalRole> Bridge<R> {
     pub(crate) fn update_endpoint(&mut self) -> Option<Outcome> {
         let want = self.remote_peers.iter().any(|z| self.remote_bridges.contains_key(z));
         if want && !self.link.is_held() {
-            if let Err(e) = self.link.open() {
-                return Some(fatal(
+            match self.link.open() {
+                Ok(()) => {}
+                // a stop was requested while the endpoint was being set up: the loop ends next
+                Err(runtime::ipc::IpcError::Interrupted) => return None,
+                Err(e) => return Some(fatal(
                     "failed",
                     Exit::Failed,
                     format!("creating the local {} endpoint on prefix {:?} for the remote {}: {e}", R::SIDE.remote_process(), self.s.ipc.prefix, R::SIDE.remote_process()),
-                ));
+                )),
             }
             eprintln!("bridge: presenting the remote {} on prefix {:?}", R::SIDE.remote_process(), self.s.ipc.prefix);
         } else if !want && self.link.is_held() {

@@ -657,6 +657,8 @@ impl RunError {
             ) => 2,
             RunError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
             RunError::Law(_) => 2,
+            // a signal while the endpoint was being set up
+            RunError::Endpoint(IpcError::Interrupted) => signals::exit_code(),
             _ => 1,
         }
     }

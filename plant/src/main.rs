@@ -292,6 +292,10 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
         }
         // names --iceoryx2-root or --prefix itself
         Err(e @ IpcError::Domain(_)) => return Err(Fail::BadInput(e.to_string())),
+        Err(IpcError::Interrupted) => {
+            let code = runtime::signals::exit_code();
+            return Err(Fail::Signalled { detail: "stopped by a signal while opening the prefix".into(), code });
+        }
         Err(e) => return Err(Fail::Failed(e.to_string())),
     };
     // (after reading --resume-from: it may name the file this run is about to replace)

@@ -109,6 +109,8 @@ impl Fail {
         match self {
             Fail::BadInput(_) | Fail::Write(WriteError::Exists(_)) => 2,
             Fail::Ipc(IpcError::InvalidPrefix(_) | IpcError::Domain(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. }) => 2,
+            // a signal while the observer was being set up
+            Fail::Ipc(IpcError::Interrupted) => signals::exit_code(),
             _ => 1,
         }
     }

@@ -561,6 +561,85 @@ fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
     let _ = std::fs::remove_file(&seg);
 }
 
+/// The same segment left *while* a process starts (a second process of the prefix killed after
+/// the first one's start-up sweep, before its node exists): the starting process removes it
+/// once it is old enough and ends as it should. The segment is made at a range of moments
+/// after the spawn, before, inside and after that window.
+#[test]
+fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
+    const LIMIT: Duration = Duration::from_secs(20);
+    let dir = TempDir::new("emptysegrace");
+    let prefix = unique_prefix("er");
+    let out = run("plant", plant_cmd(&prefix, &dir.join("p0"), &["--controller-timeout-s", "0.2"]));
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    let seg = management_segment(&prefix);
+    for delay_ms in (0..=16).step_by(2) {
+        let _ = std::fs::remove_file(&seg);
+        let mut plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join(format!("p{delay_ms}")), &["--controller-timeout-s", "0.2"]));
+        let t = Instant::now();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        // as a kill right after shm_open leaves it; refused if the plant made its own already
+        let _ = std::fs::OpenOptions::new().write(true).create_new(true).open(&seg);
+        let child = plant.child.as_mut().unwrap();
+        while child.try_wait().unwrap().is_none() {
+            assert!(t.elapsed() < LIMIT, "the plant still runs {LIMIT:?} after an empty segment appeared {delay_ms} ms after its start");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // exited: finish only collects its output
+        let out = plant.finish();
+        assert_eq!(out.status.code(), Some(3), "segment after {delay_ms} ms: {}", stderr(&out));
+    }
+    let _ = std::fs::remove_file(&seg);
+}
+
+/// A management segment that stays unopenable while a node of the prefix lives (here: left in
+/// iceoryx2's "being initialised" mode, 0200, under a running plant) cannot be repaired by a
+/// newcomer: its node creation gives up after a bounded time naming the segment (exit 1), and
+/// a SIGTERM while it retries ends it at once with 143.
+#[test]
+fn an_unopenable_management_segment_under_a_live_node_is_named_and_a_signal_ends_the_wait() {
+    let dir = TempDir::new("lockedseg");
+    let prefix = unique_prefix("ls");
+    let mut plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "120"]));
+    let t = Instant::now();
+    let seg = loop {
+        let found = std::fs::read_dir("/dev/shm").unwrap().filter_map(Result::ok).map(|e| e.path()).find(|p| {
+            let n = p.to_string_lossy();
+            n.contains(&format!("lm{}_{prefix}_", prefix.len())) && n.ends_with(".global_mgmt")
+        });
+        if let Some(p) = found.filter(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 0 && m.permissions().mode() & 0o777 == 0o600)) {
+            break p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "the plant made no management segment");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::fs::set_permissions(&seg, std::fs::Permissions::from_mode(0o200)).unwrap();
+    let recorder = || {
+        let mut c = command("recorder");
+        c.args(["--prefix", &prefix, "--hz", "--duration-s", "1"]);
+        c
+    };
+    // signalled while it retries
+    let r = Proc::spawn("recorder", recorder());
+    std::thread::sleep(Duration::from_millis(2500));
+    let t = Instant::now();
+    r.signal(libc::SIGTERM);
+    let out = r.finish();
+    assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
+    assert!(t.elapsed() < Duration::from_secs(3), "the recorder took {:?} to stop", t.elapsed());
+    // left alone: gives up, naming the segment
+    let t = Instant::now();
+    let out = run("recorder", recorder());
+    let waited = t.elapsed();
+    expect_exit("recorder", &out, 1, &["create node", &seg.display().to_string(), "mode 0200"]);
+    assert!(waited < Duration::from_secs(20), "the recorder gave up after {waited:?}");
+    // the live run was not disturbed
+    std::fs::set_permissions(&seg, std::fs::Permissions::from_mode(0o600)).unwrap();
+    plant.signal(libc::SIGTERM);
+    let out = plant.finish();
+    assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
+}
+
 /// The iceoryx2 root is per user and private; a root or shared-memory file another user
 /// could control is refused naming the option (exit 2). Parts need root (to make a directory
 /// and a file of another user); CI runs as root.

@@ -162,30 +162,71 @@ fn age(m: &std::fs::Metadata) -> Duration {
 /// segment is usable by no one, so it is removed whether or not nodes are alive; the age keeps
 /// a segment whose creator is sizing it right now. Returns how many were removed.
 pub fn remove_empty_management_segments(iox_prefix: &str, min_age: Duration) -> u64 {
-    let me = euid();
     let mut removed = 0;
     let started = std::time::Instant::now();
     loop {
-        let empty: Vec<(PathBuf, Duration)> = management_segments(iox_prefix)
-            .into_iter()
-            .filter(|(_, m)| m.uid() == me && m.len() == 0)
-            .map(|(p, m)| (p, age(&m)))
-            .collect();
-        let mut young = false;
-        for (path, age) in &empty {
-            if *age >= min_age || started.elapsed() >= min_age {
-                if std::fs::remove_file(path).is_ok() {
-                    removed += 1;
-                }
-            } else {
-                young = true;
-            }
-        }
+        // after waiting min_age, a segment still empty is abandoned whatever its time stamp says
+        let threshold = if started.elapsed() >= min_age { Duration::ZERO } else { min_age };
+        let (n, young) = remove_old_empty_segments(iox_prefix, threshold);
+        removed += n;
         if !young {
             return removed;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
+}
+
+/// One pass of [`remove_empty_management_segments`]: removes this user's empty management
+/// segments of the prefix at least `min_age` old; returns how many, and whether a younger
+/// empty one is left.
+fn remove_old_empty_segments(iox_prefix: &str, min_age: Duration) -> (u64, bool) {
+    let me = euid();
+    let (mut removed, mut young) = (0, false);
+    for (path, m) in management_segments(iox_prefix) {
+        if m.uid() != me || m.len() != 0 {
+            continue;
+        }
+        if age(&m) >= min_age {
+            removed += u64::from(std::fs::remove_file(&path).is_ok());
+        } else {
+            young = true;
+        }
+    }
+    (removed, young)
+}
+
+/// How often [`while_sweeping_empty_segments`] looks.
+const SWEEP_EVERY: Duration = Duration::from_millis(50);
+
+/// Runs `open` (an iceoryx2 call that opens the prefix's management segment: node creation)
+/// while a second thread removes this user's empty management segments of the prefix once they
+/// are `min_age` old. The start-up sweep ([`remove_empty_management_segments`]) cannot see a
+/// segment that a process killed between creating and sizing it leaves *after* the sweep, and
+/// iceoryx2 would then wait on it for ever inside `open`; removed, the open fails or creates a
+/// new segment and returns.
+pub fn while_sweeping_empty_segments<T>(iox_prefix: &str, min_age: Duration, open: impl FnOnce() -> T) -> T {
+    let done = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        let sweeper = scope.spawn(|| {
+            while !done.load(std::sync::atomic::Ordering::Acquire) {
+                remove_old_empty_segments(iox_prefix, min_age);
+                std::thread::park_timeout(SWEEP_EVERY);
+            }
+        });
+        let out = open();
+        done.store(true, std::sync::atomic::Ordering::Release);
+        sweeper.thread().unpark();
+        out
+    })
+}
+
+/// What the prefix's management segments are (path, size, mode), for a message.
+pub fn describe_management_segments(iox_prefix: &str) -> String {
+    let found: Vec<String> = management_segments(iox_prefix)
+        .iter()
+        .map(|(p, m)| format!("{} ({} bytes, mode {:04o}, owner uid {})", p.display(), m.len(), m.mode() & 0o7777, m.uid()))
+        .collect();
+    if found.is_empty() { "none".into() } else { found.join(", ") }
 }
 
 /// Narrows this user's management segments of the prefix to `0600` (iceoryx2 makes them

@@ -48,26 +48,44 @@ pub(super) fn prepare_domain(cfg: &IpcConfig) -> Result<(ServiceNames, iceoryx2:
     Ok((names, config))
 }
 
-/// The endpoint's node `labmate-<role>`, without iceoryx2's signal handling.
+/// The endpoint's node `labmate-<role>`, without iceoryx2's signal handling. Retried while
+/// the management segment is left half-made by a killed process (see `iox_domain`), for at
+/// most [`NODE_SETUP_LIMIT`], and given up at once on SIGINT / SIGTERM.
 pub(super) fn create_node(config: &iceoryx2::config::Config, names: &ServiceNames, role: &str) -> Result<Node<Svc>, IpcError> {
     let node_name = format!("labmate-{role}");
     let name = NodeName::new(&node_name).map_err(|e| setup_err("make node name", &node_name, e))?;
+    let started = std::time::Instant::now();
     let mut attempt = 0;
     let node = loop {
-        let created = NodeBuilder::new()
-            .name(&name)
-            .config(config)
-            // the binaries own signal handling; iceoryx2 must not turn SIGINT into wait results
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Svc>();
+        let created = iox_domain::while_sweeping_empty_segments(&names.iceoryx2_prefix, HUNG_AFTER, || {
+            NodeBuilder::new()
+                .name(&name)
+                .config(config)
+                // the binaries own signal handling; iceoryx2 must not turn SIGINT into wait results
+                .signal_handling_mode(SignalHandlingMode::Disabled)
+                .create::<Svc>()
+        });
         match created {
             Ok(node) => break node,
-            // a management segment left half-made by a killed process (see `iox_domain`)
-            Err(NodeCreationFailure::UnableToGenerateUniqueNodeId) if attempt < SETUP_RETRIES => {
+            Err(NodeCreationFailure::UnableToGenerateUniqueNodeId) if crate::signals::stop_requested() => {
+                return Err(IpcError::Interrupted);
+            }
+            Err(NodeCreationFailure::UnableToGenerateUniqueNodeId) if attempt < SETUP_RETRIES && started.elapsed() < NODE_SETUP_LIMIT => {
                 attempt += 1;
                 if iox_domain::remove_stale_management_segments(config, &names.iceoryx2_prefix, HUNG_AFTER) == 0 {
                     std::thread::sleep(SETUP_RETRY_PAUSE);
                 }
+            }
+            Err(e @ NodeCreationFailure::UnableToGenerateUniqueNodeId) => {
+                return Err(IpcError::Setup {
+                    step: "create node",
+                    name: node_name,
+                    detail: format!(
+                        "{e:?} for {:.1} s ({attempt} attempts): the prefix's management segment cannot be opened while a process of it is alive: {}; if no process of this prefix runs, remove it",
+                        started.elapsed().as_secs_f64(),
+                        iox_domain::describe_management_segments(&names.iceoryx2_prefix)
+                    ),
+                });
             }
             Err(e) => return Err(setup_err("create node", &node_name, e)),
         }
@@ -92,6 +110,11 @@ pub(super) const SETUP_RETRIES: u32 = 100;
 /// (iceoryx2 itself gives up after its creation timeout, 1 s).
 pub(super) const HUNG_AFTER: Duration = Duration::from_secs(1);
 pub(super) const SETUP_RETRY_PAUSE: Duration = Duration::from_millis(10);
+/// Node creation gives up after this long: a management segment that stays unopenable
+/// (iceoryx2 waits its 1 s creation timeout per attempt) while a node of the prefix lives
+/// cannot be repaired from here. Generous: a crowd of processes starting together on a
+/// loaded machine takes well under a second.
+pub(super) const NODE_SETUP_LIMIT: Duration = Duration::from_secs(10);
 /// Attempts on a hung service definition (enough for one to age past [`HUNG_AFTER`]).
 const HUNG_RETRIES: u32 = 8;
 
