@@ -59,7 +59,8 @@ struct Cli {
     /// End (exit 0) after this many seconds.
     #[arg(long)]
     duration_s: Option<f64>,
-    /// Close a chunk and flush the file at least this often, ms: what a SIGKILL can lose.
+    /// Close a chunk and flush the file at least this often, ms: what a SIGKILL can lose, plus
+    /// (polling a paced loop) the samples not yet taken, up to half a period old.
     #[arg(long, default_value_t = 100)]
     flush_ms: u64,
     /// A paced (realtime) loop is not woken on: the recorder looks for samples every N ms
@@ -212,17 +213,18 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     // this thread only copies samples out of shared memory and stamps them (a few us per
     // wake-up); encoding and writing happen on the writer thread, at low priority
     let end = loop {
-        if signals::stop_requested() {
-            break End::Signalled;
-        }
+        // on a stop request, one more look without waiting keeps what the loop published
+        // since the last one
+        let stopping = signals::stop_requested();
         if writer.is_finished() {
             break End::Done; // it failed: its error is reported below
         }
         // listening: the timeout only bounds how late a signal or the end is seen; polling:
         // the loop's idle half-period once its rhythm is known (recorder::rhythm)
-        let wait = match endpoint.is_listening() {
-            true => Duration::from_millis(50),
-            false => Duration::from_nanos(rhythm.sleep_ns(mono_now_ns(), cli.poll_ms * 1_000_000)),
+        let wait = match (stopping, endpoint.is_listening()) {
+            (true, _) => Duration::ZERO,
+            (false, true) => Duration::from_millis(50),
+            (false, false) => Duration::from_nanos(rhythm.sleep_ns(mono_now_ns(), cli.poll_ms * 1_000_000)),
         };
         let mut sink = |o: Observed, recv_ns: u64| {
             finals.observe(&o);
@@ -258,6 +260,9 @@ fn run(cli: &Cli) -> Result<End, Fail> {
             }
             Ok(_) | Err(IpcError::Interrupted) => {}
             Err(e) => return Err(Fail::Ipc(e)),
+        }
+        if stopping {
+            break End::Signalled;
         }
         if let Some((_, paced)) = mode {
             endpoint.set_listening(cli.listen || !paced).map_err(Fail::Ipc)?;

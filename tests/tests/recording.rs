@@ -288,6 +288,55 @@ fn a_recorder_killed_mid_run_leaves_a_readable_file_and_the_loop_undisturbed() {
     assert_eq!(r["differing"], 0);
 }
 
+/// SIGTERM to a recorder polling a paced loop, early in a period (after a state was published,
+/// before the recorder's look in the middle of the period): the file is finished and holds
+/// every state published before the signal. Three recorders, signalled 5, 15 and 25 ms after
+/// three publishes.
+#[test]
+fn a_recorder_stopped_by_sigterm_keeps_every_state_published_before_the_signal() {
+    let dir = TempDir::new("recterm");
+    let prefix = unique_prefix("recterm");
+    let files: Vec<PathBuf> = (0..3).map(|i| dir.join(format!("r{i}.mcap"))).collect();
+    let mut recorders: Vec<Option<Proc>> = files.iter().map(|f| Some(start_recorder(&dir, &prefix, &["--out", f.to_str().unwrap()]))).collect();
+    let rehearsal = Proc::spawn("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--mode", "realtime", "--duration", "8"]));
+    let plant_csv = dir.join("run/plant/plant.csv");
+    let start = Instant::now();
+    // well past the rhythm's capture (a few periods)
+    while data_rows(&plant_csv) < 20 {
+        assert!(start.elapsed() < Duration::from_secs(120), "the rehearsal did not get going");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let mut signalled_ns = Vec::new();
+    for (i, slot) in recorders.iter_mut().enumerate() {
+        // a new row: that period's state was published a millisecond or two ago
+        let rows = data_rows(&plant_csv);
+        while data_rows(&plant_csv) == rows {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        std::thread::sleep(Duration::from_millis(5 + 10 * i as u64));
+        let r = slot.take().unwrap();
+        signalled_ns.push(shared::contract::mono_now_ns());
+        r.signal(libc::SIGTERM);
+        let out = r.finish();
+        assert_eq!(out.status.code(), Some(143), "recorder {i}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    expect_success("rehearse (its recorders stopped)", &rehearsal.finish());
+
+    let csv = Csv::read(&plant_csv);
+    let (seq, stamp) = (csv.col("seq"), csv.col("state_mono_ns"));
+    let published: Vec<(u64, u64)> = csv.rows.iter().map(|r| (r[seq].parse().unwrap(), r[stamp].parse().unwrap())).collect();
+    for (i, (file, &signal_ns)) in files.iter().zip(&signalled_ns).enumerate() {
+        let rec = read_back(file);
+        assert!(rec["error"].is_null(), "recorder {i}: a stopped recorder finishes its file: {}", rec["error"]);
+        let recorded: Vec<u64> = messages(&rec, &format!("{prefix}/labmate/state")).iter().map(|m| m["fields"]["seq"].as_u64().unwrap()).collect();
+        // stamped 2 ms before the signal: published before it
+        let before: Vec<u64> = published.iter().filter(|(_, t)| t + 2_000_000 < signal_ns).map(|(k, _)| *k).collect();
+        assert!(before.len() >= 20, "recorder {i}: {} states before the signal", before.len());
+        let missing: Vec<&u64> = before.iter().filter(|k| !recorded.contains(k)).collect();
+        assert!(missing.is_empty(), "recorder {i}: states {missing:?} were published before the SIGTERM but are not recorded (recorded up to {:?})", recorded.last());
+    }
+}
+
 #[test]
 fn recording_a_realtime_run_with_a_tap_leaves_late_torques_at_zero() {
     let dir = TempDir::new("recrt");
