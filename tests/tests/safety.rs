@@ -529,15 +529,32 @@ fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
     assert_eq!(files_of_prefix(), Vec::<PathBuf>::new());
 }
 
-/// The management segment in /dev/shm of a prefix a process has used.
-fn management_segment(prefix: &str) -> PathBuf {
+/// The path of a prefix's management segment in /dev/shm (iceoryx2 hashes part of its name):
+/// a plant makes it and is stopped, and its end removes it, so the path is free for a test to
+/// put a file there.
+fn management_segment(dir: &TempDir, prefix: &str) -> PathBuf {
     let iox = format!("lm{}_{prefix}_", prefix.len());
-    std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
-        .expect("the plant's management segment")
+    let find = || {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .filter_map(Result::ok)
+            .map(|e| e.path())
+            .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
+    };
+    let plant = Proc::spawn("plant", plant_cmd(prefix, &dir.join("segment-maker"), &["--controller-timeout-s", "60"]));
+    let t = Instant::now();
+    let seg = loop {
+        if let Some(p) = find().filter(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 0)) {
+            break p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "the plant made no management segment");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    plant.signal(libc::SIGTERM);
+    let out = plant.finish();
+    assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
+    assert!(find().is_none(), "the plant's end left its management segment: {}", seg.display());
+    seg
 }
 
 /// A management segment left empty by a process killed between creating and sizing it (which
@@ -547,11 +564,9 @@ fn management_segment(prefix: &str) -> PathBuf {
 fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
     let dir = TempDir::new("emptyseg");
     let prefix = unique_prefix("es");
-    let out = run("plant", plant_cmd(&prefix, &dir.join("p1"), &["--controller-timeout-s", "0.2"]));
-    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
-    let seg = management_segment(&prefix);
+    let seg = management_segment(&dir, &prefix);
     // as a kill right after shm_open leaves it: there, but of size 0
-    std::fs::OpenOptions::new().write(true).truncate(true).open(&seg).unwrap();
+    std::fs::File::create(&seg).unwrap();
     assert_eq!(std::fs::metadata(&seg).unwrap().len(), 0);
     let t = Instant::now();
     let out = run("plant", plant_cmd(&prefix, &dir.join("p2"), &["--controller-timeout-s", "0.2"]));
@@ -570,9 +585,7 @@ fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
     const LIMIT: Duration = Duration::from_secs(20);
     let dir = TempDir::new("emptysegrace");
     let prefix = unique_prefix("er");
-    let out = run("plant", plant_cmd(&prefix, &dir.join("p0"), &["--controller-timeout-s", "0.2"]));
-    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
-    let seg = management_segment(&prefix);
+    let seg = management_segment(&dir, &prefix);
     for delay_ms in (0..=16).step_by(2) {
         let _ = std::fs::remove_file(&seg);
         let mut plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join(format!("p{delay_ms}")), &["--controller-timeout-s", "0.2"]));
@@ -690,11 +703,10 @@ fn a_root_or_segment_another_user_controls_is_refused() {
     expect_exit("controller, another user's root", &out, 2, &["--iceoryx2-root", "uid 65534"]);
     // the management segment of a prefix, made first by another user
     let prefix = unique_prefix("rt");
-    let out = run("plant", plant_cmd(&prefix, &dir.join("p3"), &["--controller-timeout-s", "0.2"]));
-    assert_eq!(out.status.code(), Some(3));
-    // iceoryx2 keeps the segment after its processes ended (by design); hand it to nobody, as
-    // if that user had created it first
-    let seg = management_segment(&prefix);
+    // a 16-byte node counter as iceoryx2 makes it, owned by nobody, as if that user had
+    // created it first
+    let seg = management_segment(&dir, &prefix);
+    std::fs::write(&seg, [0u8; 16]).unwrap();
     nobody(&seg);
     let out = run("plant", plant_cmd(&prefix, &dir.join("p4"), &["--controller-timeout-s", "0.2"]));
     let _ = std::fs::remove_file(&seg);
