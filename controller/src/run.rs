@@ -781,7 +781,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
         s.solve_us.max
     );
     drop(endpoint);
-    let _ = ipc.remove_leftovers();
+    let _ = ipc.remove_leftovers_at_exit();
     match (result, written) {
         // the first failure is the one reported; a summary that could not be written either
         // is said as well

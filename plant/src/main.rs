@@ -254,7 +254,7 @@ struct LeftoversAtExit<'a>(&'a IpcConfig);
 
 impl Drop for LeftoversAtExit<'_> {
     fn drop(&mut self) {
-        let _ = self.0.remove_leftovers();
+        let _ = self.0.remove_leftovers_at_exit();
     }
 }
 

@@ -275,7 +275,7 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     writer.thread().unpark();
     drop(endpoint);
     // the prefix's iceoryx2 leftovers, when the loop is gone too (else nothing is removed)
-    let _ = ipc.remove_leftovers();
+    let _ = ipc.remove_leftovers_at_exit();
     match writer.join() {
         Ok(Ok(())) => Ok(end),
         Ok(Err(e)) => Err(Fail::Write(e)),

@@ -235,11 +235,23 @@ impl IpcConfig {
     /// removal are not atomic, so do not call it while a process may be starting on the prefix.
     /// (Uses iceoryx2's doc-hidden `testing::remove_global_mgmt_segment`, pinned to 0.10.)
     pub fn remove_leftovers(&self) -> Result<bool, IpcError> {
+        // no process of the prefix is alive or starting, the caller says: stuck clean-ups and
+        // node entries without a monitor are forced at once
+        self.remove_leftovers_forcing_after(Duration::ZERO)
+    }
+
+    /// [`remove_leftovers`](Self::remove_leftovers) for a process's own exit, when another
+    /// process of the prefix may be starting right now: only what is at least
+    /// [`iox_domain::ORPHAN_MIN_AGE`] old is forced, so a node being created is never touched.
+    pub fn remove_leftovers_at_exit(&self) -> Result<bool, IpcError> {
+        self.remove_leftovers_forcing_after(crate::iox_domain::ORPHAN_MIN_AGE)
+    }
+
+    fn remove_leftovers_forcing_after(&self, force_after: Duration) -> Result<bool, IpcError> {
         let config = self.iceoryx2_config()?;
         // dead nodes whose details a kill removed, and nodes killed before their monitor
         // existed, would otherwise stay for ever (see `iox_domain`)
-        // (no process of the prefix is alive, the caller says: stuck clean-ups are forced)
-        cleanup_dead_nodes_forcing(&config, Duration::ZERO);
+        cleanup_dead_nodes_forcing(&config, force_after);
         let mut others = 0usize;
         Node::<Svc>::list(&config, |state| {
             match state {
