@@ -710,6 +710,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
         .map_err(RunError::Endpoint)?
         .with_wait(opts.wait);
     let (law, seeded) = build_law(config, &opts.law, opts.seed).map_err(RunError::Law)?;
+    // dropped after the endpoint: every way out removes the prefix's iceoryx2 leftovers when
+    // no process of it is left
+    let _leftovers = runtime::ipc::LeftoversAtExit(&ipc);
     // The role first, then the output directory, then its files: a refused second controller
     // (same prefix, or same --out) leaves every byte of the live run as it was.
     let mut endpoint = ControllerEndpoint::new(&ipc).map_err(RunError::Endpoint)?;
@@ -781,7 +784,6 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
         s.solve_us.max
     );
     drop(endpoint);
-    let _ = ipc.remove_leftovers_at_exit();
     match (result, written) {
         // the first failure is the one reported; a summary that could not be written either
         // is said as well

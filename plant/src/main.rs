@@ -248,16 +248,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// Removes the prefix's iceoryx2 leftovers when dropped; nothing while another process of the
-/// prefix lives (a refused second plant leaves the live run's files alone).
-struct LeftoversAtExit<'a>(&'a IpcConfig);
-
-impl Drop for LeftoversAtExit<'_> {
-    fn drop(&mut self) {
-        let _ = self.0.remove_leftovers_at_exit();
-    }
-}
-
 /// The plant process from the command line to its exit code. One piece: it is the fixed
 /// order of start-up (validate, claim --out, real-time setup, endpoint, wait for the
 /// controller), the loop, and the summary written on every path out; each early exit writes
@@ -295,7 +285,7 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     }
     // declared before the endpoint, so it drops after it: every way out removes the prefix's
     // iceoryx2 leftovers when no process of it is alive any more (as the controller does)
-    let _leftovers = LeftoversAtExit(&ipc);
+    let _leftovers = runtime::ipc::LeftoversAtExit(&ipc);
     // The role first, then the output directory, then its files: a refused second plant (same
     // prefix, or same --out) must leave every byte of the live run as it was.
     let mut ep = match PlantEndpoint::new(&ipc) {

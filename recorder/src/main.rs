@@ -183,6 +183,9 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     }
     // listening until the first state says the loop is paced (realtime): a lockstep loop runs
     // as fast as its law, has no timing to disturb, and is followed sample by sample
+    // dropped after the endpoint: every way out removes the prefix's iceoryx2 leftovers when
+    // the loop is gone too (else nothing is removed)
+    let _leftovers = runtime::ipc::LeftoversAtExit(&ipc);
     let mut endpoint = ObserverEndpoint::new(&ipc).map_err(Fail::Ipc)?;
     let names = endpoint.names().clone();
     let file = match &cli.out {
@@ -274,8 +277,6 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     drop(tx);
     writer.thread().unpark();
     drop(endpoint);
-    // the prefix's iceoryx2 leftovers, when the loop is gone too (else nothing is removed)
-    let _ = ipc.remove_leftovers_at_exit();
     match writer.join() {
         Ok(Ok(())) => Ok(end),
         Ok(Err(e)) => Err(Fail::Write(e)),

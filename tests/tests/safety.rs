@@ -175,6 +175,8 @@ fn services_created_by_a_foreign_participant_with_other_settings_are_refused() {
     use iceoryx2::prelude::*;
     let dir = TempDir::new("foreign");
     let prefix = unique_prefix("fgn");
+    // declared before every process and endpoint of the prefix: their leftovers go at its drop
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
     let cfg = IpcConfig::new(&prefix).unwrap();
     let names = cfg.names().unwrap();
     runtime::iox_domain::prepare_root(&cfg.root).unwrap();
@@ -368,6 +370,8 @@ fn rt_plant_of_the_configuration_is_checked_and_applied() {
 fn a_flood_of_foreign_plant_runs_is_ignored_and_the_log_stays_small() {
     let dir = TempDir::new("flood");
     let prefix = unique_prefix("fld");
+    // declared before every process and endpoint of the prefix: their leftovers go at its drop
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
     let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("c"), &["--state-timeout-s", "10"]));
     let mut ep = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
     assert!(ep.wait_for_controller(Duration::from_secs(60)).unwrap(), "controller never appeared");
@@ -455,6 +459,8 @@ fn implausible_values_are_refused_under_their_key_and_a_diverging_plant_exits_1(
     row.resize(header.split(',').count(), "");
     let rec = write(&dir, "plant.csv", &format!("{header}\n{}\n", row.join(",")));
     let prefix = unique_prefix("div");
+    // declared before every process and endpoint of the prefix: their leftovers go at its drop
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
     let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("dc2"), &[]));
     let out = run("plant", plant_cmd(&prefix, &dir.join("dp"), &["--resume-from", rec.to_str().unwrap(), "--controller-timeout-s", "120"]));
     drop(ctl);

@@ -274,6 +274,17 @@ impl IpcConfig {
     }
 }
 
+/// A process's own prefix, whose iceoryx2 leftovers are removed when this drops, if no process
+/// of it is left ([`IpcConfig::remove_leftovers_at_exit`]): declared before the endpoint, it
+/// drops after it, on every way out (a refused second process leaves the live run's files).
+pub struct LeftoversAtExit<'a>(pub &'a IpcConfig);
+
+impl Drop for LeftoversAtExit<'_> {
+    fn drop(&mut self) {
+        let _ = self.0.remove_leftovers_at_exit();
+    }
+}
+
 /// A one-off prefix (tests, launchers) whose iceoryx2 leftovers are removed when it drops:
 /// declare it before the endpoints on it, so they drop first. Outside a panic, leftovers that
 /// cannot be removed (a process of the prefix still alive) fail loudly.
