@@ -28,6 +28,15 @@ pub enum WriteError {
     Io { path: PathBuf, detail: String },
 }
 
+/// mcap's message with the system's cause: its I/O variant alone says only "I/O error from
+/// writing", not that the disk is full.
+fn mcap_detail(e: &mcap::McapError) -> String {
+    match e {
+        mcap::McapError::Io(cause) => format!("{e}: {cause}"),
+        other => other.to_string(),
+    }
+}
+
 /// Channel ids of one service: the JSON channel and, optionally, the raw one.
 #[derive(Debug, Clone, Copy)]
 struct Channels {
@@ -65,14 +74,14 @@ impl RecordingFile {
     /// Creates `path` (refused when it exists as a regular file), writes the header, schemas,
     /// channels and the metadata record, and flushes them.
     pub fn create(path: &Path, spec: &RecordingSpec, now_ns: u64) -> Result<RecordingFile, WriteError> {
-        let io = |e: &dyn std::fmt::Display| WriteError::Io { path: path.to_path_buf(), detail: e.to_string() };
+        let io = |detail: String| WriteError::Io { path: path.to_path_buf(), detail };
         if std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) {
             return Err(WriteError::Exists(path.to_path_buf()));
         }
         // not create_new: a character device (/dev/full in the tests) is a valid target too
-        let file = File::options().write(true).create(true).truncate(false).open(path).map_err(|e| io(&e))?;
+        let file = File::options().write(true).create(true).truncate(false).open(path).map_err(|e| io(e.to_string()))?;
         let options = WriteOptions::new().compression(None).chunk_size(Some(64 * 1024)).profile("").library(format!("labmate-recorder {}", env!("CARGO_PKG_VERSION")));
-        let mut writer = options.create(BufWriter::new(file)).map_err(|e| io(&e))?;
+        let mut writer = options.create(BufWriter::new(file)).map_err(|e| io(mcap_detail(&e)))?;
         let mut channel = |topic: &str, schema_name: &str, schema: String| -> Result<Channels, mcap::McapError> {
             let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes())?;
             let json = writer.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
@@ -82,13 +91,13 @@ impl RecordingFile {
             };
             Ok(Channels { json, raw })
         };
-        let state = channel(spec.state_topic, STATE_SCHEMA, state_schema()).map_err(|e| io(&e))?;
-        let torque = channel(spec.torque_topic, TORQUE_SCHEMA, torque_schema()).map_err(|e| io(&e))?;
+        let state = channel(spec.state_topic, STATE_SCHEMA, state_schema()).map_err(|e| io(mcap_detail(&e)))?;
+        let torque = channel(spec.torque_topic, TORQUE_SCHEMA, torque_schema()).map_err(|e| io(mcap_detail(&e)))?;
         let mut metadata = spec.metadata.clone();
         metadata.insert("format_version".into(), FORMAT_VERSION.to_string());
         metadata.insert("contract_version".into(), CONTRACT_VERSION.to_string());
-        writer.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata }).map_err(|e| io(&e))?;
-        writer.flush().map_err(|e| io(&e))?;
+        writer.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata }).map_err(|e| io(mcap_detail(&e)))?;
+        writer.flush().map_err(|e| io(mcap_detail(&e)))?;
         Ok(RecordingFile { path: path.to_path_buf(), writer, state, torque, sequence: 0, flush_every_ns: spec.flush_every_ns, last_flush_ns: now_ns, written: (0, 0) })
     }
 
@@ -97,8 +106,8 @@ impl RecordingFile {
         &self.path
     }
 
-    fn io(&self, e: impl std::fmt::Display) -> WriteError {
-        WriteError::Io { path: self.path.clone(), detail: e.to_string() }
+    fn io(&self, e: mcap::McapError) -> WriteError {
+        WriteError::Io { path: self.path.clone(), detail: mcap_detail(&e) }
     }
 
     fn put(&mut self, channel: u16, log_time: u64, publish_time: u64, data: &[u8]) -> Result<(), WriteError> {

@@ -409,6 +409,7 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
         (&["--out", "/nonexistent-dir/x.mcap"], 1, "/nonexistent-dir/x.mcap"),
         // a full disk
         (&["--out", "/dev/full"], 1, "/dev/full"),
+        (&["--out", "/dev/full"], 1, "No space left on device"),
     ];
     for (args, code, word) in cases {
         let mut c = command("recorder");
