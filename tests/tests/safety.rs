@@ -597,8 +597,13 @@ fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
         let mut plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join(format!("p{delay_ms}")), &["--controller-timeout-s", "0.2"]));
         let t = Instant::now();
         std::thread::sleep(Duration::from_millis(delay_ms));
-        // as a kill right after shm_open leaves it; refused if the plant made its own already
-        let _ = std::fs::OpenOptions::new().write(true).create_new(true).open(&seg);
+        // as a kill right after shm_open leaves it; refused if the plant made its own already.
+        // Every other one with a time stamp an hour ahead: it must not need to age by its clock
+        if let Ok(f) = std::fs::OpenOptions::new().write(true).create_new(true).open(&seg) {
+            if delay_ms % 4 == 2 {
+                f.set_modified(std::time::SystemTime::now() + Duration::from_secs(3600)).unwrap();
+            }
+        }
         let child = plant.child.as_mut().unwrap();
         while child.try_wait().unwrap().is_none() {
             assert!(t.elapsed() < LIMIT, "the plant still runs {LIMIT:?} after an empty segment appeared {delay_ms} ms after its start");

@@ -165,15 +165,20 @@ pub fn remove_empty_management_segments(iox_prefix: &str, min_age: Duration) -> 
     let mut removed = 0;
     let started = std::time::Instant::now();
     loop {
-        // after waiting min_age, a segment still empty is abandoned whatever its time stamp says
-        let threshold = if started.elapsed() >= min_age { Duration::ZERO } else { min_age };
-        let (n, young) = remove_old_empty_segments(iox_prefix, threshold);
+        let (n, young) = remove_old_empty_segments(iox_prefix, abandoned_after(started, min_age));
         removed += n;
         if !young {
             return removed;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
+}
+
+/// The time-stamp age from which an empty segment counts as abandoned, for a sweep that began
+/// at `started`: `min_age`, or any age once the sweep itself has watched for `min_age` (a time
+/// stamp in the future would otherwise never age, and iceoryx2 would wait on it for ever).
+fn abandoned_after(started: std::time::Instant, min_age: Duration) -> Duration {
+    if started.elapsed() >= min_age { Duration::ZERO } else { min_age }
 }
 
 /// One pass of [`remove_empty_management_segments`]: removes this user's empty management
@@ -208,8 +213,9 @@ pub fn while_sweeping_empty_segments<T>(iox_prefix: &str, min_age: Duration, ope
     let done = std::sync::atomic::AtomicBool::new(false);
     std::thread::scope(|scope| {
         let sweeper = scope.spawn(|| {
+            let started = std::time::Instant::now();
             while !done.load(std::sync::atomic::Ordering::Acquire) {
-                remove_old_empty_segments(iox_prefix, min_age);
+                remove_old_empty_segments(iox_prefix, abandoned_after(started, min_age));
                 std::thread::park_timeout(SWEEP_EVERY);
             }
         });
