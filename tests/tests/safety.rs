@@ -539,28 +539,34 @@ fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
 /// a plant makes it and is stopped, and its end removes it, so the path is free for a test to
 /// put a file there.
 fn management_segment(dir: &TempDir, prefix: &str) -> PathBuf {
-    let iox = format!("lm{}_{prefix}_", prefix.len());
-    let find = || {
-        std::fs::read_dir("/dev/shm")
-            .unwrap()
-            .filter_map(Result::ok)
-            .map(|e| e.path())
-            .find(|p| p.to_string_lossy().contains(&iox) && p.to_string_lossy().ends_with(".global_mgmt"))
-    };
     let plant = Proc::spawn("plant", plant_cmd(prefix, &dir.join("segment-maker"), &["--controller-timeout-s", "60"]));
-    let t = Instant::now();
-    let seg = loop {
-        if let Some(p) = find().filter(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 0)) {
-            break p;
-        }
-        assert!(t.elapsed() < Duration::from_secs(20), "the plant made no management segment");
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let seg = wait_for_segment(prefix, |m| m.len() > 0);
     plant.signal(libc::SIGTERM);
     let out = plant.finish();
     assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
-    assert!(find().is_none(), "the plant's end left its management segment: {}", seg.display());
+    assert!(segment_of(prefix).is_none(), "the plant's end left its management segment: {}", seg.display());
     seg
+}
+
+/// The management segment of a run's prefix in `/dev/shm`, if there is one.
+fn segment_of(prefix: &str) -> Option<PathBuf> {
+    let iox = format!("lm{}_{prefix}_", prefix.len());
+    std::fs::read_dir("/dev/shm").unwrap().filter_map(Result::ok).map(|e| e.path()).find(|p| {
+        let n = p.to_string_lossy();
+        n.contains(&iox) && n.ends_with(".global_mgmt")
+    })
+}
+
+/// Waits (at most 20 s) for the prefix's management segment to exist and be `ready`.
+fn wait_for_segment(prefix: &str, ready: impl Fn(&std::fs::Metadata) -> bool) -> PathBuf {
+    let t = Instant::now();
+    loop {
+        if let Some(p) = segment_of(prefix).filter(|p| std::fs::metadata(p).is_ok_and(|m| ready(&m))) {
+            return p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "the plant made no management segment");
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// A management segment left empty by a process killed between creating and sizing it (which
@@ -582,9 +588,9 @@ fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
     let _ = std::fs::remove_file(&seg);
 }
 
-/// The same segment left *while* a process starts (a second process of the prefix killed after
-/// the first one's start-up sweep, before its node exists): the starting process removes it
-/// once it is old enough and ends as it should. The segment is made at a range of moments
+/// The same segment left *while* a process starts (a second process of the prefix killed while
+/// the first one makes its node): the starting process removes it once it is old enough, or
+/// once it has watched it that long, and ends as it should. The segment is made at a range of moments
 /// after the spawn, before, inside and after that window.
 #[test]
 fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
@@ -624,19 +630,9 @@ fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
 fn an_unopenable_management_segment_under_a_live_node_is_named_and_a_signal_ends_the_wait() {
     let dir = TempDir::new("lockedseg");
     let prefix = unique_prefix("ls");
-    let mut plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "120"]));
-    let t = Instant::now();
-    let seg = loop {
-        let found = std::fs::read_dir("/dev/shm").unwrap().filter_map(Result::ok).map(|e| e.path()).find(|p| {
-            let n = p.to_string_lossy();
-            n.contains(&format!("lm{}_{prefix}_", prefix.len())) && n.ends_with(".global_mgmt")
-        });
-        if let Some(p) = found.filter(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 0 && m.permissions().mode() & 0o777 == 0o600)) {
-            break p;
-        }
-        assert!(t.elapsed() < Duration::from_secs(20), "the plant made no management segment");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "120"]));
+    // sized and narrowed to 0600: the plant's node is made
+    let seg = wait_for_segment(&prefix, |m| m.len() > 0 && m.permissions().mode() & 0o777 == 0o600);
     std::fs::set_permissions(&seg, std::fs::Permissions::from_mode(0o200)).unwrap();
     let recorder = || {
         let mut c = command("recorder");

@@ -154,26 +154,6 @@ fn age(m: &std::fs::Metadata) -> Duration {
     m.modified().ok().and_then(|t| t.elapsed().ok()).unwrap_or(Duration::ZERO)
 }
 
-/// Removes this user's management segments of the prefix that are still empty (size 0) after
-/// `min_age`, waiting at most that long for a younger one to grow or age. A process killed
-/// between creating the segment and sizing it leaves one that iceoryx2 0.10 waits on for ever
-/// when it creates a node (`posix_shared_memory::open_impl` retries a zero-size mapping
-/// without its timeout), so every later process of the prefix would hang at start-up. An empty
-/// segment is usable by no one, so it is removed whether or not nodes are alive; the age keeps
-/// a segment whose creator is sizing it right now. Returns how many were removed.
-pub fn remove_empty_management_segments(iox_prefix: &str, min_age: Duration) -> u64 {
-    let mut removed = 0;
-    let started = std::time::Instant::now();
-    loop {
-        let (n, young) = remove_old_empty_segments(iox_prefix, abandoned_after(started, min_age));
-        removed += n;
-        if !young {
-            return removed;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
 /// The time-stamp age from which an empty segment counts as abandoned, for a sweep that began
 /// at `started`: `min_age`, or any age once the sweep itself has watched for `min_age` (a time
 /// stamp in the future would otherwise never age, and iceoryx2 would wait on it for ever).
@@ -181,23 +161,15 @@ fn abandoned_after(started: std::time::Instant, min_age: Duration) -> Duration {
     if started.elapsed() >= min_age { Duration::ZERO } else { min_age }
 }
 
-/// One pass of [`remove_empty_management_segments`]: removes this user's empty management
-/// segments of the prefix at least `min_age` old; returns how many, and whether a younger
-/// empty one is left.
-fn remove_old_empty_segments(iox_prefix: &str, min_age: Duration) -> (u64, bool) {
+/// One pass of the sweeper: removes this user's empty management segments of the prefix at
+/// least `min_age` old.
+fn remove_old_empty_segments(iox_prefix: &str, min_age: Duration) {
     let me = euid();
-    let (mut removed, mut young) = (0, false);
     for (path, m) in management_segments(iox_prefix) {
-        if m.uid() != me || m.len() != 0 {
-            continue;
-        }
-        if age(&m) >= min_age {
-            removed += u64::from(std::fs::remove_file(&path).is_ok());
-        } else {
-            young = true;
+        if m.uid() == me && m.len() == 0 && age(&m) >= min_age {
+            let _ = std::fs::remove_file(&path);
         }
     }
-    (removed, young)
 }
 
 /// How often [`while_sweeping_empty_segments`] looks.
@@ -205,10 +177,13 @@ const SWEEP_EVERY: Duration = Duration::from_millis(50);
 
 /// Runs `open` (an iceoryx2 call that opens the prefix's management segment: node creation)
 /// while a second thread removes this user's empty management segments of the prefix once they
-/// are `min_age` old. The start-up sweep ([`remove_empty_management_segments`]) cannot see a
-/// segment that a process killed between creating and sizing it leaves *after* the sweep, and
-/// iceoryx2 would then wait on it for ever inside `open`; removed, the open fails or creates a
-/// new segment and returns.
+/// are `min_age` old, or once it has watched them for `min_age`. A process killed between
+/// creating the segment and sizing it leaves one that iceoryx2 0.10 waits on for ever when it
+/// creates a node (`posix_shared_memory::open_impl` retries a zero-size mapping without its
+/// timeout), so every later process of the prefix would hang at start-up, whether the segment
+/// was left before this call or during it. An empty segment is usable by no one, so it is
+/// removed whether or not nodes are alive; the age keeps a segment whose creator is sizing it
+/// right now. Removed, the open fails or creates a new segment and returns.
 pub fn while_sweeping_empty_segments<T>(iox_prefix: &str, min_age: Duration, open: impl FnOnce() -> T) -> T {
     let done = std::sync::atomic::AtomicBool::new(false);
     std::thread::scope(|scope| {

@@ -41,7 +41,6 @@ pub(super) fn prepare_domain(cfg: &IpcConfig) -> Result<(ServiceNames, iceoryx2:
     let config = cfg.iceoryx2_config()?;
     iox_domain::prepare_root(&cfg.root).map_err(IpcError::Domain)?;
     iox_domain::check_management_segment(&names.prefix, &names.iceoryx2_prefix).map_err(IpcError::Domain)?;
-    iox_domain::remove_empty_management_segments(&names.iceoryx2_prefix, HUNG_AFTER);
     // before the node exists: iceoryx2's creation-time clean-up would look for a dead node
     // without details in the default domain (and warn about a missing config file)
     iox_domain::repair_dead_nodes_without_details(&config);
