@@ -36,6 +36,10 @@ pub const STRIDE_SPAN_NS: u64 = 3_000_000;
 /// ...but at most this many, so that a look that comes a period late still finds the buffer
 /// (4 samples per stream) not full.
 pub const MAX_STRIDE: u64 = 3;
+const _: () = assert!(
+    MAX_STRIDE < shared::contract::qos::SUBSCRIBER_BUFFER as u64,
+    "a look one period late must find the subscriber buffer not full"
+);
 
 /// The loop's rhythm as seen in the state stream.
 #[derive(Debug, Default, Clone, Copy)]
@@ -214,7 +218,6 @@ mod tests {
         let sent = 3 * MS;
         // 1 ms periods: every third, in the middle of the third period after the newest state
         assert_eq!(sent + 100 + r.sleep_ns(sent + 100, MS), sent + 2 * MS + MS / 2);
-        assert!(MAX_STRIDE < 4, "a look one period late must find the 4-sample buffer not full");
     }
 
     #[test]
