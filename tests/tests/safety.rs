@@ -660,6 +660,32 @@ fn an_unopenable_management_segment_under_a_live_node_is_named_and_a_signal_ends
     assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
 }
 
+/// Something other than a file in the management segment's place, with no process of the
+/// prefix alive: a directory (not this tool's to remove) is refused within seconds naming its
+/// path and kind (exit 1); a FIFO (size 0, like a segment left empty) is removed as one and
+/// the process starts.
+#[test]
+fn a_directory_or_fifo_in_the_management_segments_place_is_named_or_removed() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = TempDir::new("dirseg");
+    let prefix = unique_prefix("ds");
+    let seg = management_segment(&dir, &prefix);
+    std::fs::create_dir(&seg).unwrap();
+    let t = Instant::now();
+    let out = run("plant", plant_cmd(&prefix, &dir.join("p1"), &["--controller-timeout-s", "0.2"]));
+    let waited = t.elapsed();
+    std::fs::remove_dir(&seg).unwrap();
+    expect_exit("plant", &out, 1, &["create node", &seg.display().to_string(), "a directory, not a file", "no process of the prefix is alive"]);
+    assert!(waited < Duration::from_secs(20), "the plant gave up after {waited:?}");
+    let path = std::ffi::CString::new(seg.as_os_str().as_bytes()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(path.as_ptr(), 0o600) }, 0, "mkfifo {}", seg.display());
+    let out = run("plant", plant_cmd(&prefix, &dir.join("p2"), &["--controller-timeout-s", "0.2"]));
+    let fifo_left = segment_of(&prefix);
+    let _ = std::fs::remove_file(&seg);
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    assert_eq!(fifo_left, None, "the FIFO or a segment was left");
+}
+
 /// The iceoryx2 root is per user and private; a root or shared-memory file another user
 /// could control is refused naming the option (exit 2). Parts need root (to make a directory
 /// and a file of another user); CI runs as root.

@@ -201,11 +201,23 @@ pub fn while_sweeping_empty_segments<T>(iox_prefix: &str, min_age: Duration, ope
     })
 }
 
-/// What the prefix's management segments are (path, size, mode), for a message.
+/// What the prefix's management segments are (path, kind or size, mode, owner), for a message.
 pub fn describe_management_segments(iox_prefix: &str) -> String {
     let found: Vec<String> = management_segments(iox_prefix)
         .iter()
-        .map(|(p, m)| format!("{} ({} bytes, mode {:04o}, owner uid {})", p.display(), m.len(), m.mode() & 0o7777, m.uid()))
+        .map(|(p, m)| {
+            let t = m.file_type();
+            let kind = if t.is_file() {
+                format!("{} bytes", m.len())
+            } else if t.is_dir() {
+                "a directory, not a file".into()
+            } else if t.is_symlink() {
+                "a symbolic link, not a file".into()
+            } else {
+                "a FIFO, socket or device, not a file".into()
+            };
+            format!("{} ({kind}, mode {:04o}, owner uid {})", p.display(), m.mode() & 0o7777, m.uid())
+        })
         .collect();
     if found.is_empty() { "none".into() } else { found.join(", ") }
 }
@@ -227,12 +239,7 @@ pub fn restrict_management_segment(iox_prefix: &str) {
 /// every later process of the prefix); with no live node nobody uses its counter, and the age
 /// keeps a segment another process is creating right now. Returns how many were removed.
 pub fn remove_stale_management_segments(config: &Config, iox_prefix: &str, min_age: Duration) -> u64 {
-    let mut alive = false;
-    let _ = Node::<ipc::Service>::list(config, |state| {
-        alive |= matches!(state, NodeState::Alive(_));
-        CallbackProgression::Continue
-    });
-    if alive {
+    if has_live_node(config) {
         return 0;
     }
     let me = euid();
@@ -244,6 +251,16 @@ pub fn remove_stale_management_segments(config: &Config, iox_prefix: &str, min_a
         }
     }
     removed
+}
+
+/// Whether a node of the domain is alive.
+pub fn has_live_node(config: &Config) -> bool {
+    let mut alive = false;
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        alive |= matches!(state, NodeState::Alive(_));
+        CallbackProgression::Continue
+    });
+    alive
 }
 
 /// Ids of the dead nodes of the domain whose details cannot be read.

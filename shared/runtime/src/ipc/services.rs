@@ -76,14 +76,16 @@ pub(super) fn create_node(config: &iceoryx2::config::Config, names: &ServiceName
                 }
             }
             Err(e @ NodeCreationFailure::UnableToGenerateUniqueNodeId) => {
+                let alive = iox_domain::has_live_node(config);
                 return Err(IpcError::Setup {
                     step: "create node",
                     name: node_name,
                     detail: format!(
-                        "{e:?} for {:.1} s ({attempt} attempts): the prefix's management segment cannot be opened while a process of it is alive: {}; if no process of this prefix runs, remove it",
+                        "{e:?} for {:.1} s ({attempt} attempts): the prefix's management segment cannot be opened {}: {}",
                         started.elapsed().as_secs_f64(),
+                        if alive { "while a process of it is alive" } else { "or removed, and no process of the prefix is alive" },
                         iox_domain::describe_management_segments(&names.iceoryx2_prefix)
-                    ),
+                    ) + if alive { "; if no process of this prefix runs, remove it" } else { "; remove it" },
                 });
             }
             Err(e) => return Err(setup_err("create node", &node_name, e)),
