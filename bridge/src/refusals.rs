@@ -115,7 +115,7 @@ fn describe(kind: Refusal, message: &str) -> String {
 fn record(kind: Refusal, message: &str) {
     let n = LOG.counts[kind as usize].fetch_add(1, Ordering::Relaxed) + 1;
     let text = describe(kind, message);
-    if n <= PRINT_FIRST || n % 100 == 0 {
+    if n <= PRINT_FIRST || n.is_multiple_of(100) {
         eprintln!("bridge: {text} ({n} so far)");
     }
     if let Ok(mut last) = LOG.last.lock() {

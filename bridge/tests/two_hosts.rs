@@ -786,7 +786,7 @@ fn rehearse_on_two_hosts_a_cut_link_or_a_killed_bridge_trips_the_watchdog_and_th
             assert!(u(&s, &format!("/two_host/{side}/remote_bridge_ups")) >= 2, "{}", s["two_host"]);
         }
         let loss = s["two_host"]["plant_side"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
-        assert!(loss >= 900.0 && loss < 1600.0, "link loss reported {loss} ms after the last frame (lease 1000 ms)");
+        assert!((900.0..1600.0).contains(&loss), "link loss reported {loss} ms after the last frame (lease 1000 ms)");
         eprintln!("rehearse link cut: safe state {:.0} ms after the cut, loss reported after {loss:.0} ms", f(&s, "/faults/kill/kill_to_safe_state_ms"));
     } else {
         let mut args = common.to_vec();
@@ -885,7 +885,7 @@ fn rogue_peers_get_no_sample_and_send_no_torque_and_a_second_peer_is_refused() {
     for (tag, security, key) in &rogues {
         let prefix = Prefix(unique("brR"));
         let mut c = l.hosts.cmd('b', "controller");
-        c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join(&format!("rogue-{tag}-controller")));
+        c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-controller")));
         let mut ctl = Proc::spawn(&format!("rogue-{tag}-controller"), c, &l.dir.0);
         let out = format!("rogue-{tag}");
         let mut rogue = l.bridge_on("controller-side", &prefix.0, &out, security, &[]);
@@ -969,7 +969,7 @@ fn a_connecting_bridge_refuses_a_listener_it_cannot_verify() {
         // a rogue plant side with a plant of its own, on its own prefix
         let prefix = Prefix(unique("brR"));
         let mut pc = l.hosts.cmd('a', "plant");
-        pc.args(["--prefix", &prefix.0, "--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "60"]).arg("--out").arg(l.dir.join(&format!("rogue-{tag}-plant")));
+        pc.args(["--prefix", &prefix.0, "--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-plant")));
         let mut rplant = Proc::spawn(&format!("rogue-{tag}-plant"), pc, &l.dir.0);
         let out = format!("rogue-{tag}");
         let mut rogue = l.bridge_on("plant-side", &prefix.0, &out, security, &[]);

@@ -572,7 +572,7 @@ fn solve_does_not_allocate_after_first_call() {
             }
             let after = allocations();
             assert_eq!(after - before, 0, "warm {warm} nv {nv}: {} allocations in 30 solves", after - before);
-            assert!(statuses.iter().any(|s| *s == RawStatus::Solved), "{statuses:?}");
+            assert!(statuses.contains(&RawStatus::Solved), "{statuses:?}");
         }
     }
 }

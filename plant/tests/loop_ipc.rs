@@ -487,7 +487,7 @@ fn realtime_watchdog_enters_the_safe_state_after_w_periods_and_leaves_it_on_fres
     }
     // entered by period 22 at the latest (a loaded machine may have made answers before 20
     // late and entered it earlier, for another cause)
-    let entry = f.events.iter().filter(|e| e.kind == "safe_state_entry" && e.seq <= 22).last().expect("an entry by period 22");
+    let entry = f.events.iter().rfind(|e| e.kind == "safe_state_entry" && e.seq <= 22).expect("an entry by period 22");
     assert!(entry.seq < 19 || entry.cause == "missing_periods", "{entry:?}");
     // left at the first fresh answer: 30's, unless the machine made that one late too
     let first_ok = rows.iter().find(|r| r.seq >= 30 && r.torque == TorqueStatus::Ok).expect("an answer after the gap");

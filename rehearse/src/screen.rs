@@ -87,9 +87,9 @@ fn figures_lines(screen: &mut String, i: &Inputs<'_>) {
         screen,
         "  processes    plant: exit {} ({})   controller: exit {} ({})   wall {:.1} s",
         exit_codes(i.plants),
-        get(&plant_sum, "outcome").as_str().unwrap_or("no summary"),
+        get(plant_sum, "outcome").as_str().unwrap_or("no summary"),
         exit_codes(i.ctls),
-        get(&ctl_sum, "outcome").as_str().unwrap_or("no summary"),
+        get(ctl_sum, "outcome").as_str().unwrap_or("no summary"),
         wall_s
     );
     say!(

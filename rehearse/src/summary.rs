@@ -69,10 +69,10 @@ pub(crate) fn merged(r: &Runs<'_>) -> (Map<String, Value>, Value) {
     let over = |sums: &[Value], k: &str| sums.iter().map(|v| get(v, k)).collect::<Vec<Value>>();
     // counters add up over the processes of a role; extremes take the largest
     for k in ["deadline_misses", "solved_over_budget", "answered", "duplicate_samples", "clamped_steps", "open_loop_answers", "safe_state_commands"] {
-        summary.insert(k.into(), merge::sum(&over(&ctl_sums, k)));
+        summary.insert(k.into(), merge::sum(&over(ctl_sums, k)));
     }
     for k in ["longest_miss_streak", "worst_solve_us"] {
-        summary.insert(k.into(), merge::max(&over(&ctl_sums, k)));
+        summary.insert(k.into(), merge::max(&over(ctl_sums, k)));
     }
     summary.insert("worst_solve_step".into(), get(&ctl_sum, "worst_solve_step"));
     for (k, to) in [
@@ -88,7 +88,7 @@ pub(crate) fn merged(r: &Runs<'_>) -> (Map<String, Value>, Value) {
         ("answered", "plant_answered"),
         ("periods_integrated", "plant_periods_integrated"),
     ] {
-        summary.insert(to.into(), merge::sum(&over(&plant_sums, k)));
+        summary.insert(to.into(), merge::sum(&over(plant_sums, k)));
     }
     for (k, to) in [
         ("final_answered", "plant_final_answered"),

@@ -169,7 +169,7 @@ fn plant_crash_kill_9_the_controller_sees_it_lost_and_a_restarted_plant_resumes_
     assert_eq!(ck["outcome"], "running", "{ck}");
     let at_checkpoint = u64_at(&ck, "/periods_integrated");
     let logged = p1.rows.len() as u64;
-    assert!(at_checkpoint % 50 == 0 && at_checkpoint <= logged && logged < at_checkpoint + 50 + 2, "checkpoint at {at_checkpoint} periods, {logged} logged");
+    assert!(at_checkpoint.is_multiple_of(50) && at_checkpoint <= logged && logged < at_checkpoint + 50 + 2, "checkpoint at {at_checkpoint} periods, {logged} logged");
     let p2 = plant_rows(&dir.join("plant.2/plant.csv"));
     let last = p1.rows.last().unwrap();
     let num = |csv: &Csv, r: &[String], c: &str| -> f64 { r[csv.col(c)].parse().unwrap() };
@@ -491,7 +491,7 @@ fn arbitrary_bytes_as_config_give_exit_2_and_never_a_panic() {
     let dir = TempDir::new("fuzz");
     let mut refused = 0;
     for (i, (name, bytes)) in fuzz_inputs().into_iter().enumerate() {
-        let cfg = dir.join(&format!("in{i}.toml"));
+        let cfg = dir.join(format!("in{i}.toml"));
         std::fs::write(&cfg, &bytes).unwrap();
         // the library must not panic either; an input it accepts is a valid configuration
         // (e.g. paper.toml cut at a line end), not bad input: skip it
@@ -502,7 +502,7 @@ fn arbitrary_bytes_as_config_give_exit_2_and_never_a_panic() {
         }
         refused += 1;
         for bin in ["controller", "plant", "rehearse"] {
-            let out = run(bin, fuzz_command(bin, &cfg, &dir.join(&format!("out{i}"))));
+            let out = run(bin, fuzz_command(bin, &cfg, &dir.join(format!("out{i}"))));
             let err = String::from_utf8_lossy(&out.stderr);
             assert_eq!(out.status.code(), Some(2), "{bin} with {name}: {}\n{err}", out.status);
             assert!(!err.contains("panicked") && !err.contains("RUST_BACKTRACE"), "{bin} with {name}: {err}");

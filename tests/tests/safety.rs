@@ -476,7 +476,7 @@ fn an_interrupted_plant_is_not_a_completed_run_for_the_controller() {
     let dir = TempDir::new("abort");
     for (sig, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
         let prefix = unique_prefix("abt");
-        let (pout, cout) = (dir.join(&format!("p{sig}")), dir.join(&format!("c{sig}")));
+        let (pout, cout) = (dir.join(format!("p{sig}")), dir.join(format!("c{sig}")));
         let ctl = Proc::spawn("controller", controller_cmd(&prefix, &cout, &[]));
         let plant = Proc::spawn("plant", plant_cmd(&prefix, &pout, &["--mode", "realtime", "--time-scale", "5", "--duration", "60", "--controller-timeout-s", "120"]));
         wait_for_rows(&pout.join("plant.csv"), 10, &plant);

@@ -152,12 +152,12 @@ fn lockstep_trajectory_equals_the_offline_simulation() {
     let t = read_json(&dir.join("timing.json"));
     for name in ["solve_us", "step_us", "round_trip_us"] {
         check_stats(name, &t[name], REFERENCE_STEPS as u64);
-        assert!(dir.join(&format!("{name}.hist.txt")).is_file());
+        assert!(dir.join(format!("{name}.hist.txt")).is_file());
         for png in [format!("{name}_hist.png"), format!("{name}_series.png"), format!("{name}_percentile.png")] {
             let len = std::fs::metadata(dir.join(&png)).map(|m| m.len()).unwrap_or(0);
             assert!(len > 1000, "{png}: {len} bytes");
         }
-        check_hgrm(&dir.join(&format!("{name}.hgrm")), &t[name]);
+        check_hgrm(&dir.join(format!("{name}.hgrm")), &t[name]);
         // 50 samples do not support p99.9, and the timing entry says so
         assert_eq!(t[name]["p999_supported"], false, "{name}");
         assert_eq!(t[name]["p99_supported"], false, "{name}: 50 samples do not support p99 either");
@@ -296,10 +296,10 @@ fn realtime_at_time_scale_10_converges_and_reports_timing() {
     check_stats("period_us", &t["period_us"], steps - skipped - 1);
     assert!((t["wall_period_us"].as_f64().unwrap() - 10_000.0).abs() < 1e-6);
     for name in ["solve_us", "step_us", "round_trip_us", "wakeup_jitter_us", "period_us"] {
-        assert!(dir.join(&format!("{name}.hist.txt")).is_file(), "{name}.hist.txt");
-        assert!(dir.join(&format!("{name}_hist.png")).is_file(), "{name}_hist.png");
-        assert!(dir.join(&format!("{name}_percentile.png")).is_file(), "{name}_percentile.png");
-        check_hgrm(&dir.join(&format!("{name}.hgrm")), &t[name]);
+        assert!(dir.join(format!("{name}.hist.txt")).is_file(), "{name}.hist.txt");
+        assert!(dir.join(format!("{name}_hist.png")).is_file(), "{name}_hist.png");
+        assert!(dir.join(format!("{name}_percentile.png")).is_file(), "{name}_percentile.png");
+        check_hgrm(&dir.join(format!("{name}.hgrm")), &t[name]);
     }
     // async gain update: the step answers without waiting for the solver
     assert!(t["step_us"]["p50"].as_f64() < t["solve_us"]["max"].as_f64());

@@ -565,7 +565,7 @@ pub(crate) mod tests {
         let s = LmiSolution::from_x(&raw.x);
         assert!(verify(&sample_data(2), &s, 1e-7).accepted && accepts(&sample_data(2), &s, 1e-7), "{raw:?}");
         for bad in [f64::NAN, f64::INFINITY] {
-            let mut cases = vec![sample_data(2), sample_data(2), sample_data(2), sample_data(2)];
+            let mut cases = [sample_data(2), sample_data(2), sample_data(2), sample_data(2)];
             cases[0].e[1] = bad;
             cases[1].u_tilde_max = bad;
             cases[2].vertices[1].a[(2, 3)] = bad;

@@ -114,7 +114,7 @@ mod tests {
         let every = FaultArgs { fault: Some(FaultKind::Drop), fault_step: 3, fault_every: 4, ..Default::default() };
         assert_eq!(fired(&every), vec![3, 7, 11, 15, 19]);
         assert_eq!(fired(&FaultArgs::default()), Vec::<u64>::new());
-        let scheduled = |j: u64| j == 3 || (j > 3 && (j - 3) % 4 == 0);
+        let scheduled = |j: u64| j == 3 || (j > 3 && (j - 3).is_multiple_of(4));
         for k in 0..30 {
             let next = (k..40).find(|j| scheduled(*j));
             assert_eq!(every.next_at_or_after(k), next, "{k}");
