@@ -181,11 +181,11 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     if !(1..=1000).contains(&cli.poll_ms) {
         return Err(Fail::BadInput(format!("--poll-ms: {} must be in [1, 1000]", cli.poll_ms)));
     }
-    // listening until the first state says the loop is paced (realtime): a lockstep loop runs
-    // as fast as its law, has no timing to disturb, and is followed sample by sample
     // dropped after the endpoint: every way out removes the prefix's iceoryx2 leftovers when
     // the loop is gone too (else nothing is removed)
     let _leftovers = runtime::ipc::LeftoversAtExit(&ipc);
+    // listening until the first state says the loop is paced (realtime): a lockstep loop runs
+    // as fast as its law, has no timing to disturb, and is followed sample by sample
     let mut endpoint = ObserverEndpoint::new(&ipc).map_err(Fail::Ipc)?;
     let names = endpoint.names().clone();
     let file = match &cli.out {

@@ -76,16 +76,19 @@ pub(super) fn create_node(config: &iceoryx2::config::Config, names: &ServiceName
                 }
             }
             Err(e @ NodeCreationFailure::UnableToGenerateUniqueNodeId) => {
-                let alive = iox_domain::has_live_node(config);
+                let (why, advice) = if iox_domain::has_live_node(config) {
+                    ("while a process of it is alive", "if no process of this prefix runs, remove it")
+                } else {
+                    ("or removed, and no process of the prefix is alive", "remove it")
+                };
                 return Err(IpcError::Setup {
                     step: "create node",
                     name: node_name,
                     detail: format!(
-                        "{e:?} for {:.1} s ({attempt} attempts): the prefix's management segment cannot be opened {}: {}",
+                        "{e:?} for {:.1} s ({attempt} attempts): the prefix's management segment cannot be opened {why}: {}; {advice}",
                         started.elapsed().as_secs_f64(),
-                        if alive { "while a process of it is alive" } else { "or removed, and no process of the prefix is alive" },
                         iox_domain::describe_management_segments(&names.iceoryx2_prefix)
-                    ) + if alive { "; if no process of this prefix runs, remove it" } else { "; remove it" },
+                    ),
                 });
             }
             Err(e) => return Err(setup_err("create node", &node_name, e)),
