@@ -244,7 +244,7 @@ impl NotifySocket {
 
 /// Files of the run prefix under the iceoryx2 root (`services/`, `nodes/<id>/`).
 fn iox_files(root: &Path, prefix: &str, sub: &str) -> usize {
-    let tag = format!("lm{}_{prefix}_", prefix.len());
+    let tag = shared::contract::iceoryx2_prefix(prefix);
     testkit::files_under(&root.join(sub)).iter().filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&tag))).count()
 }
 

@@ -59,7 +59,7 @@ fn common_checks(dir: &TempDir, out: &Output, s: &Value, prefix: &str) {
     assert!(u1.iter().zip(&u2).all(|(a, b)| a.hypot(*b) <= U_MAX + 1e-9));
     assert_no_panic(dir.path(), &[&out.stdout, &out.stderr]);
     assert!(assert_outputs_parseable(dir.path()) >= 6);
-    let tag = format!("lm{}_{prefix}_", prefix.len());
+    let tag = shared::contract::iceoryx2_prefix(prefix);
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with(&tag)).collect())
         .unwrap_or_default();

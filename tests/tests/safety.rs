@@ -500,7 +500,7 @@ fn an_interrupted_plant_is_not_a_completed_run_for_the_controller() {
 fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
     let dir = TempDir::new("startkill");
     let prefix = unique_prefix("sk");
-    let iox = format!("lm{}_{prefix}_", prefix.len());
+    let iox = shared::contract::iceoryx2_prefix(&prefix);
     let root = runtime::iox_domain::default_root();
     let files_of_prefix = || -> Vec<PathBuf> {
         let mut v: Vec<PathBuf> = testkit::files_under(&root).into_iter().filter(|p| p.to_string_lossy().contains(&iox)).collect();
@@ -550,7 +550,7 @@ fn management_segment(dir: &TempDir, prefix: &str) -> PathBuf {
 
 /// The management segment of a run's prefix in `/dev/shm`, if there is one.
 fn segment_of(prefix: &str) -> Option<PathBuf> {
-    let iox = format!("lm{}_{prefix}_", prefix.len());
+    let iox = shared::contract::iceoryx2_prefix(prefix);
     std::fs::read_dir("/dev/shm").unwrap().filter_map(Result::ok).map(|e| e.path()).find(|p| {
         let n = p.to_string_lossy();
         n.contains(&iox) && n.ends_with(".global_mgmt")
@@ -590,8 +590,8 @@ fn an_empty_management_segment_left_by_a_kill_does_not_hang_the_next_process() {
 
 /// The same segment left *while* a process starts (a second process of the prefix killed while
 /// the first one makes its node): the starting process removes it once it is old enough, or
-/// once it has watched it that long, and ends as it should. The segment is made at a range of moments
-/// after the spawn, before, inside and after that window.
+/// once it has watched it that long, and ends as it should. The segment is made at a range of
+/// moments after the spawn, before, inside and after that window.
 #[test]
 fn an_empty_management_segment_made_during_start_up_does_not_hang_it() {
     const LIMIT: Duration = Duration::from_secs(20);

@@ -59,7 +59,7 @@ fn rehearse(dir: &TempDir, args: &[&str]) -> (std::process::Command, String) {
 
 /// No iceoryx2 file of the prefix is left in /dev/shm.
 fn assert_no_leftovers(prefix: &str) {
-    let tag = format!("lm{}_{prefix}_", prefix.len());
+    let tag = shared::contract::iceoryx2_prefix(prefix);
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with(&tag)).collect())
         .unwrap_or_default();
