@@ -594,6 +594,54 @@ fn limits_are_reported() {
     assert_eq!(class(ipm.solve(&data, None).status), class(ClarabelSolver::new(false).solve(&data, None).status));
 }
 
+/// A time limit bounds the solve: the run stops before an iteration that would cross it
+/// (rather than at the first check after it, which overran the limit by up to an iteration).
+/// Judged by the median of 21 solves, so that one pre-empted iteration does not decide it.
+#[test]
+fn a_time_limit_bounds_the_solve() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let data = random_instance(&mut rng, 4, Kind::Regular);
+    let mut ipm = IpmSolver::default();
+    ipm.set_warm_start(false);
+    let timed = |ipm: &mut IpmSolver, limit: Option<Duration>| {
+        let t0 = Instant::now();
+        let raw = ipm.solve(&data, limit);
+        (raw, t0.elapsed())
+    };
+    let mut full: Vec<(lmi::solver::RawSolve, Duration)> = (0..5).map(|_| timed(&mut ipm, None)).collect();
+    full.sort_by_key(|f| f.1);
+    let (raw, took) = full[2];
+    assert_eq!(raw.status, RawStatus::Solved);
+    assert!(raw.iterations >= 6, "{} iterations: too few to stop half way", raw.iterations);
+    let limit = took / 2;
+    let mut limited: Vec<(lmi::solver::RawSolve, Duration)> = (0..21).map(|_| timed(&mut ipm, Some(limit))).collect();
+    limited.sort_by_key(|l| l.1);
+    let (median_raw, median) = limited[10];
+    assert_eq!(median_raw.status, RawStatus::MaxTime, "half the time of a full solve ({took:?}) does not solve it");
+    assert!(median < limit, "median limited solve {median:?} against the limit {limit:?} (full solve {took:?}, {} iterations)", raw.iterations);
+    assert!(median_raw.iterations > 0, "it stopped before its first iteration");
+}
+
+/// A solve cut short by its time limit leaves the last solution as the next warm start: the
+/// solve after it is the one it would have been without the cut (same iterations, same
+/// point), not a cold start.
+#[test]
+fn a_solve_cut_by_its_time_limit_keeps_the_warm_start() {
+    let problems = closed_loop_problems(Formulation::ReferenceFrame, VertexSet::Independent, 40);
+    let (a, b) = (&problems[30], &problems[31]);
+    let mut cut = IpmSolver::default();
+    let mut uncut = IpmSolver::default();
+    assert_eq!(cut.solve(a, None).status, RawStatus::Solved);
+    assert_eq!(uncut.solve(a, None).status, RawStatus::Solved);
+    assert_eq!(cut.solve(b, Some(Duration::ZERO)).status, RawStatus::MaxTime);
+    let after_cut = cut.solve(b, None);
+    let plain = uncut.solve(b, None);
+    assert_eq!(after_cut.status, RawStatus::Solved);
+    assert_eq!((after_cut.iterations, after_cut.x), (plain.iterations, plain.x));
+    let cold = IpmSolver::default().solve(b, None);
+    assert!(cold.iterations > plain.iterations, "cold {} warm {}: the warm start should save iterations here", cold.iterations, plain.iterations);
+}
+
 /// The closed-loop states of the paper scenario, as `controller bench` builds them.
 fn closed_loop_problems(formulation: Formulation, vs: VertexSet, n: usize) -> Vec<ProblemData> {
     use controller::law::{model_spec, RhcController};

@@ -31,6 +31,17 @@ pub(super) struct Progress {
     /// The barrier parameter's degree: sum_b dim_b + 1 (tau).
     pub(super) degree: f64,
     norm_c: f64,
+    /// When the time limit was last checked (once per iteration), and the longest time
+    /// between two checks so far (at the first check: the warm run's, for its cold repeat).
+    last_check: Option<Instant>,
+    longest_iteration: Duration,
+}
+
+/// Whether one more iteration, expected to take as long as the longest one so far, ends
+/// within the limit. A limit bounds the solve: the run stops before an iteration that would
+/// cross it, not after it (an iteration is about a tenth of a solve).
+pub(super) fn another_iteration_fits(elapsed: Duration, longest_iteration: Duration, limit: Duration) -> bool {
+    elapsed.saturating_add(longest_iteration) < limit
 }
 
 impl IpmSolver {
@@ -65,6 +76,8 @@ impl IpmSolver {
             last_reduced: None,
             degree: (self.degree + 1) as f64,
             norm_c: norm2(&self.c),
+            last_check: None,
+            longest_iteration: self.iteration_estimate,
         };
         if !started {
             let raw = self.conclude(Exit::StartNotDefinite, &p);
@@ -77,6 +90,7 @@ impl IpmSolver {
                 break exit;
             }
         };
+        self.iteration_estimate = p.longest_iteration;
         let raw = self.conclude(exit, &p);
         self.clock.lap(Phase::Update);
         raw
@@ -273,7 +287,12 @@ impl IpmSolver {
             return Err(Exit::IterationLimit);
         }
         if let Some(limit) = time_limit {
-            if start.elapsed() >= limit {
+            let now = Instant::now();
+            if let Some(last) = p.last_check {
+                p.longest_iteration = p.longest_iteration.max(now.saturating_duration_since(last));
+            }
+            p.last_check = Some(now);
+            if !another_iteration_fits(now.saturating_duration_since(start), p.longest_iteration, limit) {
                 return Err(Exit::TimeLimit);
             }
         }
@@ -370,7 +389,10 @@ impl IpmSolver {
                     self.warm_z[b][k] = blk.z[k] / tau;
                 }
             }
-        } else {
+        } else if status != RawStatus::MaxTime {
+            // A run cut short by its time limit says nothing against the last solution, which
+            // stays the next warm start: a cold start takes about half as many iterations
+            // again, so under a tight budget one miss would make every later solve miss.
             self.warm_valid = false;
         }
         RawSolve { status, x, iterations }

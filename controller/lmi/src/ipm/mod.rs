@@ -79,8 +79,10 @@
 //!   the same tests with reduced tolerances (feasibility 1e-4, gap 5e-5, infeasibility 5e-5
 //!   with kappa / tau > 1e7; clarabel's reduced values) give `AlmostSolved` /
 //!   `PrimalInfeasible`; otherwise `NumericalError` / `MaxIterations`.
-//! - `MaxIterations`, `MaxTime` (checked every iteration), `NumericalError` (Cholesky
-//!   failure, NaN or infinity anywhere).
+//! - `MaxIterations`, `MaxTime`, `NumericalError` (Cholesky failure, NaN or infinity
+//!   anywhere). The time limit bounds the solve: before each iteration the run stops if the
+//!   time used plus its longest iteration so far would reach the limit (an iteration is
+//!   about a tenth of a solve, so stopping after the limit would overrun it by that much).
 //! - best iterate: the best iterate within 10 times the full tolerances (AlmostSolved by
 //!   the reduced ones) is kept; after 3 iterations without improvement, or on any of the
 //!   failures above, it is returned as `AlmostSolved` (near the end the direction, dtau above

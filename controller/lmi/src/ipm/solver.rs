@@ -44,6 +44,10 @@ pub struct IpmSolver {
     pub(super) warm_z: Vec<Mat>,
     /// Time per phase (with `settings.phase_times`).
     pub(super) clock: PhaseClock,
+    /// The longest iteration of the warm run under a time limit: what the first iteration of
+    /// its cold repeat is expected to take. Zero at the start of every solve, so that one
+    /// long (pre-empted) iteration cannot stop later solves before their first iteration.
+    pub(super) iteration_estimate: Duration,
 }
 
 impl Default for IpmSolver {
@@ -80,6 +84,7 @@ impl IpmSolver {
             warm_s: Vec::new(),
             warm_z: Vec::new(),
             clock: PhaseClock::new(),
+            iteration_estimate: Duration::ZERO,
         }
     }
 
@@ -118,6 +123,7 @@ impl LmiSolver for IpmSolver {
 
     fn solve(&mut self, data: &ProblemData, time_limit: Option<Duration>) -> RawSolve {
         let start = Instant::now();
+        self.iteration_estimate = Duration::ZERO;
         self.clock.start(self.settings.phase_times, start);
         let nv = data.vertices.len();
         let finite = data.e.iter().all(|v| v.is_finite())

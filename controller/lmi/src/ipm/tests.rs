@@ -185,3 +185,18 @@ fn max_step_matches_definition() {
     // A cap below the bound is returned as is.
     assert_eq!(max_step::<17>(&s, &dm, &u, 0.5 * a, 1e-3, &mut t1, &mut t2, &mut t3), 0.5 * a);
 }
+
+#[test]
+fn an_iteration_starts_only_if_it_is_expected_to_end_within_the_limit() {
+    use super::iterate::another_iteration_fits;
+    use std::time::Duration;
+    let us = Duration::from_micros;
+    // no iteration measured yet: as long as time is left
+    assert!(another_iteration_fits(us(899), Duration::ZERO, us(900)));
+    assert!(!another_iteration_fits(us(900), Duration::ZERO, us(900)));
+    // one more iteration of 70 us would end at 900 us or later: stop now
+    assert!(another_iteration_fits(us(829), us(70), us(900)));
+    assert!(!another_iteration_fits(us(830), us(70), us(900)));
+    // a pre-empted iteration (seconds) stops the run, and nothing overflows
+    assert!(!another_iteration_fits(us(100), Duration::MAX, us(900)));
+}
