@@ -427,7 +427,18 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     let flushed = sink.checkpoints.finish();
     let outcome = match result {
         Ok(o) => o,
-        Err(e) => return Err(early_exit(&plant, Fail::Failed(e.to_string()), rt)),
+        Err(failure) => {
+            // what the loop counted until it failed, not the zeros of a run that never began
+            let fail = Fail::Failed(failure.error.to_string());
+            let mut summary = PlantSummary::from_outcome(labels.clone(), steps, &plant, &config, &failure.outcome, fail.code() as i32);
+            summary.end = fail.end().into();
+            summary.end_detail = Some(fail.to_string());
+            summary.rt = rt;
+            if let Err(e) = write_summary(out.path(), &summary) {
+                eprintln!("plant: {e}");
+            }
+            return Err(fail);
+        }
     };
     if let Err(e) = flushed {
         // as a failed checkpoint during the run: the run failed, its summary says why

@@ -635,6 +635,18 @@ pub enum LoopError {
     Ipc { what: String, source: IpcError },
 }
 
+/// A loop that failed: why, and what it had counted until then.
+pub struct LoopFailure {
+    pub error: LoopError,
+    pub outcome: Outcome,
+}
+
+impl std::fmt::Debug for LoopFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "LoopFailure({:?})", self.error)
+    }
+}
+
 /// The seq after a served period, or how the loop ended and the seq it ended at (a stop
 /// still counts the period it answered; a lost controller does not).
 fn next_seq(served: Served, k: u64) -> ControlFlow<(End, u64), u64> {
@@ -657,7 +669,7 @@ pub fn run(
     opts: &LoopOptions,
     sink: &mut impl RowSink,
     stop: &dyn Fn() -> bool,
-) -> Result<Outcome, LoopError> {
+) -> Result<Outcome, Box<LoopFailure>> {
     let cap = opts.steps.saturating_sub(opts.first_seq) as usize + 1;
     let period_wall_ns = (plant.period_s() / opts.time_scale * 1e9).round() as u64;
     let mut lp = Loop {
@@ -691,113 +703,121 @@ pub fn run(
     let mut margin = None;
     let k0 = opts.first_seq;
     let mut k = k0;
-
-    match opts.mode {
-        Mode::Lockstep => {
-            while k < opts.steps {
-                lp.mark_warmup(k);
-                if stop() {
-                    end = End::Interrupted;
-                    break;
-                }
-                match next_seq(lp.serve(k, None, None)?, k) {
-                    ControlFlow::Continue(next) => k = next,
-                    ControlFlow::Break((stopped, next)) => {
-                        (end, k) = (stopped, next);
+    let mut hot_path = None;
+    let mut last_seq = k0.saturating_sub(1);
+    // Every way out of the loop, a failure too, ends in an Outcome: the final summary of a
+    // failed run keeps what was counted (it replaces the last checkpoint).
+    let mut drive = || -> Result<(), LoopError> {
+        match opts.mode {
+            Mode::Lockstep => {
+                while k < opts.steps {
+                    lp.mark_warmup(k);
+                    if stop() {
+                        end = End::Interrupted;
                         break;
                     }
-                }
-            }
-        }
-        Mode::Realtime => {
-            // first period one period from now, so set-up costs do not count as jitter;
-            // the schedule counts periods from the first sample served
-            let sched = Schedule::new(mono_now_ns() + period_wall_ns, lp.plant.period_s(), opts.time_scale);
-            let m = opts.margin_ns.unwrap_or_else(|| default_margin_ns(sched.period_ns()));
-            margin = Some(m);
-            let mut prev_wake: Option<u64> = None;
-            while k < opts.steps {
-                lp.mark_warmup(k);
-                let i = k - k0;
-                if stop() || !sleep_until(sched.start(i), stop) {
-                    end = End::Interrupted;
-                    break;
-                }
-                let wake = mono_now_ns();
-                let jitter = wake.saturating_sub(sched.start(i));
-                wakeup_jitter.record_ns(jitter);
-                if let Some(p) = prev_wake {
-                    period.record_ns(wake - p);
-                }
-                prev_wake = Some(wake);
-                let (served, skipped) = sched.after_wake(i, wake);
-                if skipped > 0 {
-                    lp.counters.overruns += 1;
-                    while k < (k0 + served).min(opts.steps) {
-                        // a skipped period had no valid torque either: W in a row trip the
-                        // watchdog (a stalled plant must not integrate a held torque for ever)
-                        lp.missing = lp.missing.saturating_add(1);
-                        if lp.missing >= opts.watchdog.periods && !lp.safe {
-                            lp.trip("skipped_periods", k, mono_now_ns());
+                    match next_seq(lp.serve(k, None, None)?, k) {
+                        ControlFlow::Continue(next) => k = next,
+                        ControlFlow::Break((stopped, next)) => {
+                            (end, k) = (stopped, next);
+                            break;
                         }
-                        let z = *lp.plant.state();
-                        let u = lp.fallback_input();
-                        let row = StepRow {
-                            seq: k,
-                            t: lp.plant.time_of(k),
-                            z: [z[0], z[1], z[2], z[3], z[4]],
-                            u: [u[0], u[1]],
-                            held: true,
-                            torque: TorqueStatus::Skipped,
-                            round_trip_ns: None,
-                            wakeup_jitter_ns: None,
-                            flags: 0,
-                            verdict: None,
-                            safe_state: lp.safe,
-                            fault: None,
-                            controller_run: None,
-                            state_mono_ns: None,
-                        };
-                        lp.finish_period(row, u)?;
-                        lp.counters.skipped_periods += 1;
-                        k += 1;
-                    }
-                    lp.pending_flags |= state_flags::OVERRUN | state_flags::HOLD_APPLIED;
-                    if k >= opts.steps {
-                        break;
-                    }
-                }
-                let i = k - k0;
-                match next_seq(lp.serve(k, Some(sched.deadline(i, m)), Some(jitter))?, k) {
-                    ControlFlow::Continue(next) => k = next,
-                    ControlFlow::Break((stopped, next)) => {
-                        (end, k) = (stopped, next);
-                        break;
                     }
                 }
             }
-            if end == End::Completed {
-                sleep_until(sched.start(k - k0), stop);
+            Mode::Realtime => {
+                // first period one period from now, so set-up costs do not count as jitter;
+                // the schedule counts periods from the first sample served
+                let sched = Schedule::new(mono_now_ns() + period_wall_ns, lp.plant.period_s(), opts.time_scale);
+                let m = opts.margin_ns.unwrap_or_else(|| default_margin_ns(sched.period_ns()));
+                margin = Some(m);
+                let mut prev_wake: Option<u64> = None;
+                while k < opts.steps {
+                    lp.mark_warmup(k);
+                    let i = k - k0;
+                    if stop() || !sleep_until(sched.start(i), stop) {
+                        end = End::Interrupted;
+                        break;
+                    }
+                    let wake = mono_now_ns();
+                    let jitter = wake.saturating_sub(sched.start(i));
+                    wakeup_jitter.record_ns(jitter);
+                    if let Some(p) = prev_wake {
+                        period.record_ns(wake - p);
+                    }
+                    prev_wake = Some(wake);
+                    let (served, skipped) = sched.after_wake(i, wake);
+                    if skipped > 0 {
+                        lp.counters.overruns += 1;
+                        while k < (k0 + served).min(opts.steps) {
+                            // a skipped period had no valid torque either: W in a row trip the
+                            // watchdog (a stalled plant must not integrate a held torque for ever)
+                            lp.missing = lp.missing.saturating_add(1);
+                            if lp.missing >= opts.watchdog.periods && !lp.safe {
+                                lp.trip("skipped_periods", k, mono_now_ns());
+                            }
+                            let z = *lp.plant.state();
+                            let u = lp.fallback_input();
+                            let row = StepRow {
+                                seq: k,
+                                t: lp.plant.time_of(k),
+                                z: [z[0], z[1], z[2], z[3], z[4]],
+                                u: [u[0], u[1]],
+                                held: true,
+                                torque: TorqueStatus::Skipped,
+                                round_trip_ns: None,
+                                wakeup_jitter_ns: None,
+                                flags: 0,
+                                verdict: None,
+                                safe_state: lp.safe,
+                                fault: None,
+                                controller_run: None,
+                                state_mono_ns: None,
+                            };
+                            lp.finish_period(row, u)?;
+                            lp.counters.skipped_periods += 1;
+                            k += 1;
+                        }
+                        lp.pending_flags |= state_flags::OVERRUN | state_flags::HOLD_APPLIED;
+                        if k >= opts.steps {
+                            break;
+                        }
+                    }
+                    let i = k - k0;
+                    match next_seq(lp.serve(k, Some(sched.deadline(i, m)), Some(jitter))?, k) {
+                        ControlFlow::Continue(next) => k = next,
+                        ControlFlow::Break((stopped, next)) => {
+                            (end, k) = (stopped, next);
+                            break;
+                        }
+                    }
+                }
+                if end == End::Completed {
+                    sleep_until(sched.start(k - k0), stop);
+                }
             }
         }
-    }
-    let hot_path = lp.hot_path(k);
-    let mut last_seq = k.saturating_sub(1);
-    match end {
-        End::Completed => {
-            lp.final_sample(k, opts.controller_timeout, false)?;
-            last_seq = k;
+        hot_path = Some(lp.hot_path(k));
+        last_seq = k.saturating_sub(1);
+        match end {
+            End::Completed => {
+                lp.final_sample(k, opts.controller_timeout, false)?;
+                last_seq = k;
+            }
+            End::Interrupted => {
+                lp.final_sample(k, FINAL_WAIT_ON_STOP.min(opts.controller_timeout), true)?;
+                last_seq = k;
+            }
+            End::ControllerLost { .. } => {}
         }
-        End::Interrupted => {
-            lp.final_sample(k, FINAL_WAIT_ON_STOP.min(opts.controller_timeout), true)?;
-            last_seq = k;
-        }
-        End::ControllerLost { .. } => {}
-    }
+        Ok(())
+    };
+    let driven = drive();
+    let hot_path = hot_path.unwrap_or_else(|| lp.hot_path(k));
     lp.faults.in_safe_state_at_end = lp.safe;
     lp.faults.superseded_torques = lp.ep.stats().superseded;
     lp.faults.rejected_samples = lp.counters.rejected_by_cause;
-    Ok(Outcome {
+    let outcome = Outcome {
         end,
         counters: lp.counters,
         faults: lp.faults,
@@ -807,5 +827,9 @@ pub fn run(
         hot_path,
         margin_ns: margin,
         last_seq,
-    })
+    };
+    match driven {
+        Ok(()) => Ok(outcome),
+        Err(error) => Err(Box::new(LoopFailure { error, outcome })),
+    }
 }

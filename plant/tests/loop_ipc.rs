@@ -4,7 +4,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use plant::log::{StepRow, TorqueStatus};
+use plant::log::{RowSink, StepRow, TorqueStatus};
 use plant::model::Plant;
 use plant::run::{run, End, LoopOptions, Mode, WatchdogOptions, WARMUP_STEPS};
 use plant::torque::{HoldPolicy, SafeInput};
@@ -634,4 +634,33 @@ fn plant_side_faults_corrupt_and_drop_its_state_samples() {
     assert!(o.faults.safe_state_steps >= 1, "{:?}", o.faults);
     assert_eq!(rows[6].fault, Some(FaultKind::Drop));
     assert!(rows[6].safe_state);
+}
+
+/// A loop that fails mid-run (here plant.csv refuses its 11th row, as on a full disk) hands
+/// back what it counted until then, so the final summary does not read as a run that never
+/// began.
+#[test]
+fn a_loop_that_fails_mid_run_returns_its_counts_with_the_error() {
+    struct FailsAfter(u64);
+    impl RowSink for FailsAfter {
+        fn row(&mut self, _: &StepRow) -> std::io::Result<()> {
+            if self.0 == 0 {
+                return Err(std::io::Error::other("no space left (test)"));
+            }
+            self.0 -= 1;
+            Ok(())
+        }
+    }
+    let dom = domain("fails");
+    let (mut ep, _ctl) = start(&dom, |_| Act::Answer);
+    let config = Config::default();
+    let mut plant = Plant::new(&config, 1.0, 1.0, new_run_id());
+    let Err(failure) = run(&mut ep, &mut plant, &options(Mode::Lockstep, 40), &mut FailsAfter(10), &|| false) else {
+        panic!("the loop went on past a failed row");
+    };
+    assert!(matches!(failure.error, plant::run::LoopError::Log(_)), "{:?}", failure.error);
+    assert_eq!(failure.outcome.counters.published, 11, "{:?}", failure.outcome.counters);
+    assert_eq!(failure.outcome.counters.answered, 11, "{:?}", failure.outcome.counters);
+    assert_eq!(failure.outcome.counters.periods_integrated, 10, "{:?}", failure.outcome.counters);
+    assert_eq!(failure.outcome.round_trip.stats().n, 11);
 }
