@@ -70,9 +70,13 @@ impl RobotConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct UncertaintyConfig {
+    #[serde(deserialize_with = "exact::array")]
     pub mass_scale: [f64; 2],
+    #[serde(deserialize_with = "exact::array")]
     pub inertia_scale: [f64; 2],
+    #[serde(deserialize_with = "exact::array")]
     pub wheel_radius_scale: [f64; 2],
+    #[serde(deserialize_with = "exact::array")]
     pub half_axle_scale: [f64; 2],
 }
 
@@ -214,7 +218,9 @@ impl ReferenceConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct WeightsConfig {
+    #[serde(deserialize_with = "exact::matrix")]
     pub q1: [[f64; 5]; 5],
+    #[serde(deserialize_with = "exact::matrix")]
     pub r: [[f64; 2]; 2],
 }
 
@@ -258,6 +264,7 @@ pub struct SimulationConfig {
     /// RK4 substeps per sampling period in the plant.
     pub rk4_substeps: u32,
     /// z(0) = [x, y, phi, v, omega].
+    #[serde(deserialize_with = "exact::array")]
     pub initial_state: [f64; 5],
     /// True-parameter cases simulated by `controller offline`.
     pub cases: Vec<PlantCase>,
@@ -735,6 +742,30 @@ fn locate_key(text: &str, offset: usize) -> String {
     }
 }
 
+/// Fixed-size arrays of the configuration read at exactly their length: the `toml` crate
+/// hands serde's array impls the first N elements and drops the rest, so
+/// `mass_scale = [1.0, 1.2, 1.5]` would silently design for [1.0, 1.2].
+mod exact {
+    use serde::de::{Deserialize, Deserializer, Error};
+
+    fn sized<'de, D: Deserializer<'de>, T, const N: usize>(v: Vec<T>, what: &str) -> Result<[T; N], D::Error> {
+        let n = v.len();
+        v.try_into().map_err(|_| D::Error::invalid_length(n, &format!("{N} {what}").as_str()))
+    }
+
+    pub(super) fn array<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
+        sized::<D, f64, N>(Vec::<f64>::deserialize(d)?, "numbers")
+    }
+
+    pub(super) fn matrix<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[[f64; N]; N], D::Error> {
+        let rows = Vec::<Vec<f64>>::deserialize(d)?
+            .into_iter()
+            .map(|r| sized::<D, f64, N>(r, "numbers in each row"))
+            .collect::<Result<Vec<[f64; N]>, D::Error>>()?;
+        sized::<D, [f64; N], N>(rows, "rows")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -775,6 +806,26 @@ mod tests {
         let q1_asym = "[weights]\nq1 = [[1,0.5,0,0,0],[0,1,0,0,0],[0,0,1,0,0],[0,0,0,1,0],[0,0,0,0,1]]";
         assert_eq!(err(q1_asym).field, "weights.q1");
         assert!(err("[simulation]\ncases = []").field.starts_with("simulation.cases"));
+    }
+
+    /// A fixed-size array with more (or fewer) elements than it has is refused, naming the
+    /// key, never cut to its first elements (the polytope would be smaller than written).
+    #[test]
+    fn arrays_of_the_wrong_length_are_refused_naming_the_key() {
+        for (text, field) in [
+            ("[uncertainty]\nmass_scale = [1.0, 1.2, 1.5]", "uncertainty.mass_scale"),
+            ("[uncertainty]\ninertia_scale = [1.0, 1.2, \"x\"]", "uncertainty.inertia_scale"),
+            ("[uncertainty]\nhalf_axle_scale = [1.0]", "uncertainty.half_axle_scale"),
+            ("[simulation]\ninitial_state = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "simulation.initial_state"),
+            ("[weights]\nr = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]", "weights.r"),
+            ("[weights]\nr = [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]", "weights.r"),
+        ] {
+            let e = err(text);
+            assert_eq!(e.field, field, "{text}: {e:?}");
+            assert!(e.message.contains("invalid length") || e.message.contains("invalid type"), "{text}: {}", e.message);
+        }
+        let ok = Config::from_toml("[uncertainty]\nmass_scale = [1.0, 1.25]").unwrap();
+        assert_eq!(ok.uncertainty.mass_scale, [1.0, 1.25]);
     }
 
     #[test]
