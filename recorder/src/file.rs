@@ -23,6 +23,11 @@ pub enum WriteError {
     /// The file exists already: a recording is never overwritten.
     #[error("--out {0}: the file exists (a recording is never overwritten; choose another name)")]
     Exists(PathBuf),
+    /// Something that is not a file, nor a character device, is in the way (a symbolic link,
+    /// which could point at a file that would be overwritten; a FIFO, whose open would wait
+    /// for a reader; a directory).
+    #[error("--out {0}: is a {1}, not a file (give the path of a new file)")]
+    NotAFile(PathBuf, &'static str),
     /// Creating or writing the file failed (unwritable directory, full disk...).
     #[error("--out {path}: {detail}")]
     Io { path: PathBuf, detail: String },
@@ -42,6 +47,36 @@ fn mcap_detail(e: &mcap::McapError) -> String {
 struct Channels {
     json: u16,
     raw: Option<u16>,
+}
+
+enum NewFile {
+    Exists,
+    NotAFile(&'static str),
+    Io(std::io::Error),
+}
+
+/// Creates `path` as a new file, never following a symbolic link (O_EXCL), or opens the
+/// character device already there (/dev/full in the tests) without waiting.
+fn open_new(path: &Path) -> Result<File, NewFile> {
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    match File::options().write(true).create_new(true).open(path) {
+        Ok(f) => return Ok(f),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(NewFile::Io(e)),
+    }
+    let ft = std::fs::symlink_metadata(path).map_err(NewFile::Io)?.file_type();
+    if ft.is_file() {
+        return Err(NewFile::Exists);
+    }
+    if !ft.is_char_device() {
+        return Err(NewFile::NotAFile(runtime::files::file_kind(&ft)));
+    }
+    let f = File::options().write(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_NOCTTY).open(path).map_err(NewFile::Io)?;
+    // what was opened is what was looked at
+    match f.metadata().map_err(NewFile::Io)?.file_type() {
+        t if t.is_char_device() => Ok(f),
+        t => Err(NewFile::NotAFile(runtime::files::file_kind(&t))),
+    }
 }
 
 /// An open recording.
@@ -75,11 +110,11 @@ impl RecordingFile {
     /// channels and the metadata record, and flushes them.
     pub fn create(path: &Path, spec: &RecordingSpec, now_ns: u64) -> Result<RecordingFile, WriteError> {
         let io = |detail: String| WriteError::Io { path: path.to_path_buf(), detail };
-        if std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) {
-            return Err(WriteError::Exists(path.to_path_buf()));
-        }
-        // not create_new: a character device (/dev/full in the tests) is a valid target too
-        let file = File::options().write(true).create(true).truncate(false).open(path).map_err(|e| io(e.to_string()))?;
+        let file = open_new(path).map_err(|e| match e {
+            NewFile::Exists => WriteError::Exists(path.to_path_buf()),
+            NewFile::NotAFile(kind) => WriteError::NotAFile(path.to_path_buf(), kind),
+            NewFile::Io(e) => io(e.to_string()),
+        })?;
         let options = WriteOptions::new().compression(None).chunk_size(Some(64 * 1024)).profile("").library(format!("labmate-recorder {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(|e| io(mcap_detail(&e)))?;
         let mut channel = |topic: &str, schema_name: &str, schema: String| -> Result<Channels, mcap::McapError> {
@@ -200,6 +235,9 @@ pub enum ReadError {
     NoMetadata(PathBuf),
     #[error("{0}: chunks compressed with {1:?}; this build reads uncompressed recordings (as the recorder writes them)")]
     Compressed(PathBuf, String),
+    /// A record the MCAP reader cannot take apart (a length that overruns its record).
+    #[error("{0}: a damaged record: {1}")]
+    Damaged(PathBuf, String),
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -211,6 +249,8 @@ enum Kind {
 
 struct Reader<'p> {
     path: &'p Path,
+    /// Reading the records of a chunk.
+    in_chunk: bool,
     schemas: BTreeMap<u16, String>,
     channels: BTreeMap<u16, Kind>,
     out: Recording,
@@ -255,7 +295,18 @@ impl Reader<'_> {
                 check_versions(self.path, &m.metadata)?;
                 self.out.metadata = m.metadata;
             }
+            Record::Chunk { .. } if self.in_chunk => {
+                // MCAP has no chunks inside chunks; the recorder never writes one
+                self.out.truncated = Some("a chunk inside a chunk (damaged); read up to the chunk before it".into());
+                return Ok(false);
+            }
             Record::Chunk { header, data } => {
+                // the chunk's CRC before any of its records is used: mcap checks it only after
+                // yielding them all
+                if header.compression.is_empty() && header.uncompressed_crc != 0 && crc32fast::hash(&data) != header.uncompressed_crc {
+                    self.out.truncated = Some("a chunk whose CRC does not match its contents (damaged); read up to the chunk before it".into());
+                    return Ok(false);
+                }
                 let compressed = |e: mcap::McapError| match e {
                     mcap::McapError::UnsupportedCompression(c) => ReadError::Compressed(self.path.into(), c),
                     e => ReadError::Io(self.path.into(), std::io::Error::other(e)),
@@ -264,7 +315,12 @@ impl Reader<'_> {
                 for r in chunk {
                     match r {
                         Ok(r) => {
-                            self.record(r)?;
+                            self.in_chunk = true;
+                            let go_on = self.record(r);
+                            self.in_chunk = false;
+                            if !go_on? {
+                                return Ok(false);
+                            }
                         }
                         Err(mcap::McapError::UnsupportedCompression(c)) => return Err(ReadError::Compressed(self.path.into(), c)),
                         Err(e) => {
@@ -308,23 +364,32 @@ impl Recording {
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(ReadError::NotMcap(path.into()));
         }
-        let mut reader = Reader { path, schemas: BTreeMap::new(), channels: BTreeMap::new(), out: Recording::default() };
-        let records = mcap::read::LinearReader::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| ReadError::Io(path.into(), std::io::Error::other(e)))?;
+        let mut reader = Reader { path, in_chunk: false, schemas: BTreeMap::new(), channels: BTreeMap::new(), out: Recording::default() };
         let mut footer = false;
-        for r in records {
-            match r {
-                Ok(r) => {
-                    let is_footer = matches!(r, mcap::records::Record::Footer(_));
-                    if !reader.record(r)? {
-                        footer = is_footer;
+        // mcap 0.26 panics on some damaged records (a length that wraps, an attachment cut
+        // short); that is a damaged file, not a failure of this program
+        let parsed = quietly_catching_panics(|| -> Result<(), ReadError> {
+            let records = mcap::read::LinearReader::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| ReadError::Io(path.into(), std::io::Error::other(e)))?;
+            for r in records {
+                match r {
+                    Ok(r) => {
+                        let is_footer = matches!(r, mcap::records::Record::Footer(_));
+                        if !reader.record(r)? {
+                            footer = is_footer;
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        reader.out.truncated = Some(format!("cut short after the last complete record: {e}"));
                         break;
                     }
                 }
-                Err(e) => {
-                    reader.out.truncated = Some(format!("cut short after the last complete record: {e}"));
-                    break;
-                }
             }
+            Ok(())
+        });
+        match parsed {
+            Ok(result) => result?,
+            Err(why) => return Err(ReadError::Damaged(path.into(), format!("the MCAP reader gave up on it ({why})"))),
         }
         if !footer && reader.out.truncated.is_none() {
             reader.out.truncated = Some("no footer (the recorder did not finish the file)".into());
@@ -334,5 +399,147 @@ impl Recording {
             return Err(ReadError::NoMetadata(path.into()));
         }
         Ok(out)
+    }
+}
+
+/// Runs `f`, turning a panic into its message, without the panic hook's report on stderr
+/// (the caller reports it as an error). For single-threaded callers: the hook is global.
+fn quietly_catching_panics<R>(f: impl FnOnce() -> R) -> Result<R, String> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    std::panic::set_hook(hook);
+    r.map_err(|p| p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic".into()))
+}
+
+#[cfg(test)]
+mod damaged_files {
+    use super::*;
+
+    /// A finished recording of `n` states, one chunk per state (flushed after each).
+    fn recording(path: &Path, n: u64) -> Vec<u8> {
+        let spec = RecordingSpec { state_topic: "s", torque_topic: "t", raw: false, metadata: BTreeMap::new(), flush_every_ns: 1 };
+        let mut f = RecordingFile::create(path, &spec, 0).unwrap();
+        for k in 0..n {
+            f.write_state(&StateSample::new(7, k, k as f64 * 0.1, [k as f64, 0.0, 0.0, 0.0, 0.0], 0), k + 1).unwrap();
+            f.flush_if_due(u64::MAX / 2 + k).unwrap();
+        }
+        f.finish().unwrap();
+        std::fs::read(path).unwrap()
+    }
+
+    /// (offset, opcode, body length) of the top-level records.
+    fn records(b: &[u8]) -> Vec<(usize, u8, usize)> {
+        let mut out = Vec::new();
+        let mut off = 8;
+        while off + 9 <= b.len() {
+            let len = u64::from_le_bytes(b[off + 1..off + 9].try_into().unwrap()) as usize;
+            out.push((off, b[off], len));
+            off += 9 + len;
+        }
+        out
+    }
+
+    fn record(op: u8, body: &[u8]) -> Vec<u8> {
+        let mut r = vec![op];
+        r.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        r.extend_from_slice(body);
+        r
+    }
+
+    /// An uncompressed chunk record around `inner` records, with a correct CRC.
+    fn chunk(inner: &[u8]) -> Vec<u8> {
+        let mut body = Vec::new();
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&(inner.len() as u64).to_le_bytes());
+        body.extend_from_slice(&crc32fast::hash(inner).to_le_bytes());
+        body.extend_from_slice(&0u32.to_le_bytes()); // compression ""
+        body.extend_from_slice(&(inner.len() as u64).to_le_bytes());
+        body.extend_from_slice(inner);
+        record(0x06, &body)
+    }
+
+    const CHUNK: u8 = 0x06;
+
+    /// The file with `insert` placed before the first chunk.
+    fn with_before_first_chunk(good: &[u8], insert: &[u8]) -> Vec<u8> {
+        let first = records(good).into_iter().find(|r| r.1 == CHUNK).unwrap().0;
+        [&good[..first], insert, &good[first..]].concat()
+    }
+
+    fn scratch(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("recorder-damaged-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn read_bytes(dir: &Path, name: &str, bytes: &[u8]) -> Result<Recording, ReadError> {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        Recording::read(&p)
+    }
+
+    #[test]
+    fn records_that_crash_the_mcap_reader_are_a_damaged_file() {
+        let d = scratch("crash");
+        let good = recording(&d.join("good.mcap"), 5);
+        assert_eq!(Recording::read(&d.join("good.mcap")).unwrap().states.len(), 5);
+        // a record inside a chunk whose length wraps around u64
+        let mut wrap = vec![0x05u8];
+        wrap.extend_from_slice(&(u64::MAX - 8).to_le_bytes());
+        let e = read_bytes(&d, "wrap.mcap", &with_before_first_chunk(&good, &chunk(&wrap))).unwrap_err();
+        assert!(matches!(e, ReadError::Damaged(..)), "{e}");
+        assert!(e.to_string().contains("wrap.mcap") && e.to_string().contains("damaged record"), "{e}");
+        // an attachment cut short after its data length (no data, no CRC)
+        let mut att = Vec::new();
+        att.extend_from_slice(&0u64.to_le_bytes());
+        att.extend_from_slice(&0u64.to_le_bytes());
+        for s in ["a", "b"] {
+            att.extend_from_slice(&(s.len() as u32).to_le_bytes());
+            att.extend_from_slice(s.as_bytes());
+        }
+        att.extend_from_slice(&0u64.to_le_bytes());
+        let e = read_bytes(&d, "att.mcap", &with_before_first_chunk(&good, &record(0x09, &att))).unwrap_err();
+        assert!(matches!(e, ReadError::Damaged(..)), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn nested_chunks_stop_the_read_without_recursing() {
+        let d = scratch("nest");
+        let good = recording(&d.join("good.mcap"), 3);
+        // 5000 chunks inside each other: the reader used to recurse once per level (a stack
+        // overflow near 6000, and memory quadratic in the depth)
+        let mut inner = Vec::new();
+        for _ in 0..5000 {
+            inner = chunk(&inner);
+        }
+        let t0 = std::time::Instant::now();
+        const DATA_END: u8 = 0x0F;
+        let end = records(&good).into_iter().find(|r| r.1 == DATA_END).unwrap().0;
+        let r = read_bytes(&d, "nest.mcap", &[&good[..end], inner.as_slice(), &good[end..]].concat()).unwrap();
+        assert!(t0.elapsed() < std::time::Duration::from_secs(1), "{:?}", t0.elapsed());
+        assert_eq!(r.states.len(), 3);
+        assert!(r.truncated.as_deref().is_some_and(|t| t.contains("chunk inside a chunk")), "{:?}", r.truncated);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_chunk_whose_crc_fails_is_not_used() {
+        let d = scratch("crc");
+        let mut bytes = recording(&d.join("good.mcap"), 6);
+        // one byte inside the third chunk's message data, the CRC left as written
+        let third = records(&bytes).into_iter().filter(|r| r.1 == CHUNK).nth(2).unwrap();
+        let last_byte = third.0 + 9 + third.2 - 1;
+        bytes[last_byte] ^= 0x01;
+        let r = read_bytes(&d, "crc.mcap", &bytes).unwrap();
+        assert!(r.states.len() < 6, "the damaged chunk and those after it are not read");
+        for (i, s) in r.states.iter().enumerate() {
+            assert_eq!((s.sample.seq, s.sample.z[0]), (i as u64, i as f64), "states before the damage, as written");
+        }
+        assert!(r.truncated.as_deref().is_some_and(|t| t.contains("CRC")), "{:?}", r.truncated);
+        let _ = std::fs::remove_dir_all(&d);
     }
 }

@@ -108,7 +108,7 @@ enum Fail {
 impl Fail {
     fn code(&self) -> u8 {
         match self {
-            Fail::BadInput(_) | Fail::Write(WriteError::Exists(_)) => 2,
+            Fail::BadInput(_) | Fail::Write(WriteError::Exists(_) | WriteError::NotAFile(..)) => 2,
             Fail::Ipc(IpcError::InvalidPrefix(_) | IpcError::Domain(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. }) => 2,
             // a signal while the observer was being set up
             Fail::Ipc(IpcError::Interrupted) => signals::exit_code(),
@@ -203,7 +203,17 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     // once subscribed and the writer runs: a launcher that waits for it starts the loop on a
     // recorder that has finished starting
     if let Some(ready) = &cli.ready_file {
-        std::fs::write(ready, "ready\n").map_err(|e| Fail::BadInput(format!("--ready-file {}: {e}", ready.display())))?;
+        // never through a link, and never waiting: a FIFO nobody reads is refused (ENXIO)
+        use std::io::Write as _;
+        use std::os::unix::fs::OpenOptionsExt as _;
+        std::fs::File::options()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_NOCTTY)
+            .open(ready)
+            .and_then(|mut f| f.write_all(b"ready\n"))
+            .map_err(|e| Fail::BadInput(format!("--ready-file {}: {e}", ready.display())))?;
     }
     let until = cli.duration_s.map(|d| mono_now_ns().saturating_add((d * 1e9) as u64));
     let mut finals = FinalWatch::default();

@@ -399,9 +399,25 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
     let prefix = unique_prefix("recin");
     let exists = dir.join("exists.mcap");
     std::fs::write(&exists, "keep me").unwrap();
+    // a link to a file (which would be overwritten through it), a dangling one, a FIFO
+    // (whose open would wait for a reader, deaf to SIGTERM)
+    let precious = dir.join("precious.txt");
+    std::fs::write(&precious, "precious").unwrap();
+    let link = dir.join("link.mcap");
+    std::os::unix::fs::symlink(&precious, &link).unwrap();
+    let dangling = dir.join("dangling.mcap");
+    std::os::unix::fs::symlink(dir.join("elsewhere.mcap"), &dangling).unwrap();
+    let fifo = dir.join("fifo.mcap");
+    testkit::mkfifo(&fifo);
+    let ready_fifo = dir.join("ready.fifo");
+    testkit::mkfifo(&ready_fifo);
     let cases: &[(&[&str], i32, &str)] = &[
         (&[], 2, "nothing to do"),
         (&["--out", exists.to_str().unwrap()], 2, "exists.mcap"),
+        (&["--out", link.to_str().unwrap()], 2, "symbolic link"),
+        (&["--out", dangling.to_str().unwrap()], 2, "symbolic link"),
+        (&["--out", fifo.to_str().unwrap()], 2, "FIFO"),
+        (&["--echo", "--ready-file", ready_fifo.to_str().unwrap()], 2, "--ready-file"),
         (&["--echo", "--meta", "novalue"], 2, "--meta"),
         (&["--echo", "--meta", "host=x"], 2, "--meta"),
         (&["--echo", "--duration-s", "0"], 2, "--duration-s"),
@@ -424,6 +440,8 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
         expect_exit(&format!("recorder {args:?}"), &o, *code, &[word]);
     }
     assert_eq!(std::fs::read_to_string(&exists).unwrap(), "keep me", "an existing file is never touched");
+    assert_eq!(std::fs::read_to_string(&precious).unwrap(), "precious", "nor one a link points at");
+    assert!(!dir.join("elsewhere.mcap").exists(), "nor is a dangling link's target created");
     // rehearse --record with an unwritable file fails before the loop starts, naming it
     let out = run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--record", "/nonexistent-dir/x.mcap"]));
     expect_exit("rehearse --record unwritable", &out, 1, &["/nonexistent-dir/x.mcap"]);
