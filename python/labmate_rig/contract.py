@@ -11,7 +11,7 @@ __all__ = [
     "STATE_SERVICE_SUFFIX", "TORQUE_SERVICE_SUFFIX", "STATE_READY_SERVICE_SUFFIX",
     "TORQUE_READY_SERVICE_SUFFIX", "STATE_HISTORY", "TORQUE_HISTORY", "SUBSCRIBER_BUFFER",
     "SUBSCRIBER_MAX_BORROWED", "MAX_PUBLISHERS", "MAX_SUBSCRIBERS", "SAFE_OVERFLOW",
-    "MAX_EVENT_PORTS", "EV_DATA", "EV_PEER_JOINED", "EV_PEER_LEFT", "EV_PEER_DEAD",
+    "MAX_EVENT_PORTS", "PUBSUB_MAX_NODES", "EVENT_MAX_NODES", "EV_DATA", "EV_PEER_JOINED", "EV_PEER_LEFT", "EV_PEER_DEAD",
     "StateFlags", "TorqueFlags", "Verdict", "StateSample", "TorqueSample",
     "validate_prefix", "iceoryx2_prefix", "service_names", "default_root", "mono_now_ns",
     "new_run_id",
@@ -37,6 +37,8 @@ MAX_PUBLISHERS = 1
 MAX_SUBSCRIBERS = 4
 SAFE_OVERFLOW = True
 MAX_EVENT_PORTS = 4
+PUBSUB_MAX_NODES = 20  # iceoryx2 0.10's default, pinned
+EVENT_MAX_NODES = 36  # iceoryx2 0.10's default, pinned; the event services have no deadline
 EV_DATA = 1
 EV_PEER_JOINED = 2
 EV_PEER_LEFT = 3

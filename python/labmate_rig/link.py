@@ -94,6 +94,7 @@ def _open_pubsub(node, name: str, payload, history: int):
                 .enable_safe_overflow(c.SAFE_OVERFLOW)
                 .max_publishers(c.MAX_PUBLISHERS)
                 .max_subscribers(c.MAX_SUBSCRIBERS)
+                .max_nodes(c.PUBSUB_MAX_NODES)
                 .open_or_create())
     f = _retrying(f"open publish-subscribe service {name}", make)
     # open_or_create accepts larger limits than requested: compare every setting exactly
@@ -104,6 +105,7 @@ def _open_pubsub(node, name: str, payload, history: int):
     _check(name, s.subscriber_max_buffer_size, c.SUBSCRIBER_BUFFER, "subscriber_max_buffer_size")
     _check(name, s.subscriber_max_borrowed_samples, c.SUBSCRIBER_MAX_BORROWED, "subscriber_max_borrowed_samples")
     _check(name, s.has_safe_overflow, c.SAFE_OVERFLOW, "safe_overflow")
+    _check(name, s.max_nodes, c.PUBSUB_MAX_NODES, "max_nodes")
     return f
 
 
@@ -119,6 +121,7 @@ def _open_event(node, name: str):
                 .notifier_created_event(iox.EventId.new(c.EV_PEER_JOINED))
                 .notifier_dropped_event(iox.EventId.new(c.EV_PEER_LEFT))
                 .notifier_dead_event(iox.EventId.new(c.EV_PEER_DEAD))
+                .max_nodes(c.EVENT_MAX_NODES)
                 .open_or_create())
     f = _retrying(f"open event service {name}", make)
     s = f.static_config
@@ -127,6 +130,8 @@ def _open_event(node, name: str):
     _check(name, _event_id(s.notifier_created_event), c.EV_PEER_JOINED, "notifier_created_event")
     _check(name, _event_id(s.notifier_dropped_event), c.EV_PEER_LEFT, "notifier_dropped_event")
     _check(name, _event_id(s.notifier_dead_event), c.EV_PEER_DEAD, "notifier_dead_event")
+    _check(name, s.max_nodes, c.EVENT_MAX_NODES, "max_nodes")
+    _check(name, s.deadline, None, "deadline")
     return f
 
 

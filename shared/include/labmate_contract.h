@@ -41,6 +41,8 @@ extern "C" {
 #define LABMATE_MAX_SUBSCRIBERS 4u
 #define LABMATE_SAFE_OVERFLOW 1
 #define LABMATE_MAX_EVENT_PORTS 4u /* max_notifiers and max_listeners */
+#define LABMATE_PUBSUB_MAX_NODES 20u /* max_nodes of the publish-subscribe services */
+#define LABMATE_EVENT_MAX_NODES 36u /* max_nodes of the event services (no deadline) */
 #define LABMATE_EV_DATA 1u
 #define LABMATE_EV_PEER_JOINED 2u /* notifier_created_event */
 #define LABMATE_EV_PEER_LEFT 3u   /* notifier_dropped_event */

@@ -86,6 +86,12 @@ pub mod qos {
     pub const EV_PEER_LEFT: usize = 3;
     /// `notifier_dead_event` of both event services: a dead peer's notifier was cleaned up.
     pub const EV_PEER_DEAD: usize = 4;
+    /// `max_nodes` of both publish-subscribe services (iceoryx2 0.10's default, pinned: a
+    /// service made with fewer turns away the second process).
+    pub const PUBSUB_MAX_NODES: usize = 20;
+    /// `max_nodes` of both event services (iceoryx2 0.10's default, pinned). The event
+    /// services have no deadline: a notifier of a service with one fails once it has passed.
+    pub const EVENT_MAX_NODES: usize = 36;
 }
 
 /// Service names are `<prefix>` followed by one of these.

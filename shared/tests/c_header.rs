@@ -31,7 +31,7 @@ fn rust_table() -> BTreeMap<String, String> {
     num("TorqueSample.align", align_of::<TorqueSample>() as u64);
     field!(num, TorqueSample, q, answers_seq, plant_run_id, controller_run_id, u, gamma, solve_ns, step_ns, recv_mono_ns, send_mono_ns, verdict, flags, contract_version, _reserved);
 
-    let constants: [(&str, u64); 36] = [
+    let constants: [(&str, u64); 38] = [
         ("LABMATE_CONTRACT_VERSION", CONTRACT_VERSION as u64),
         ("LABMATE_MAX_PREFIX_LEN", MAX_PREFIX_LEN as u64),
         ("LABMATE_STATE_HISTORY", qos::STATE_HISTORY as u64),
@@ -42,6 +42,8 @@ fn rust_table() -> BTreeMap<String, String> {
         ("LABMATE_MAX_SUBSCRIBERS", qos::MAX_SUBSCRIBERS as u64),
         ("LABMATE_SAFE_OVERFLOW", qos::SAFE_OVERFLOW as u64),
         ("LABMATE_MAX_EVENT_PORTS", qos::MAX_EVENT_PORTS as u64),
+        ("LABMATE_PUBSUB_MAX_NODES", qos::PUBSUB_MAX_NODES as u64),
+        ("LABMATE_EVENT_MAX_NODES", qos::EVENT_MAX_NODES as u64),
         ("LABMATE_EV_DATA", qos::EV_DATA as u64),
         ("LABMATE_EV_PEER_JOINED", qos::EV_PEER_JOINED as u64),
         ("LABMATE_EV_PEER_LEFT", qos::EV_PEER_LEFT as u64),

@@ -39,6 +39,7 @@ def python_table():
         "SUBSCRIBER_MAX_BORROWED": contract.SUBSCRIBER_MAX_BORROWED,
         "MAX_PUBLISHERS": contract.MAX_PUBLISHERS, "MAX_SUBSCRIBERS": contract.MAX_SUBSCRIBERS,
         "SAFE_OVERFLOW": int(contract.SAFE_OVERFLOW), "MAX_EVENT_PORTS": contract.MAX_EVENT_PORTS,
+        "PUBSUB_MAX_NODES": contract.PUBSUB_MAX_NODES, "EVENT_MAX_NODES": contract.EVENT_MAX_NODES,
         "EV_DATA": contract.EV_DATA, "EV_PEER_JOINED": contract.EV_PEER_JOINED,
         "EV_PEER_LEFT": contract.EV_PEER_LEFT, "EV_PEER_DEAD": contract.EV_PEER_DEAD,
     }

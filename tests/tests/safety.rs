@@ -167,39 +167,83 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
     assert_outputs_parseable(dir.path());
 }
 
-/// A foreign participant that creates the services first with other settings (here more
-/// publishers, which would let a second plant in) is refused: exit 2 naming the service and
-/// the setting. (At 202efe5 two live plants were accepted: 601 reconnects.)
+/// A foreign participant that creates a service first with other settings is refused: exit 2
+/// naming the service and the setting. Three squats: more publishers (which would let a second
+/// plant in; at 202efe5 two live plants were accepted: 601 reconnects), fewer nodes (the second
+/// process failed with exit 1 and iceoryx2's words), and an event deadline (the loop ran, and a
+/// plant stopped for longer than it failed with exit 1: "MissedDeadline").
 #[test]
 fn services_created_by_a_foreign_participant_with_other_settings_are_refused() {
     use iceoryx2::prelude::*;
-    let dir = TempDir::new("foreign");
-    let prefix = unique_prefix("fgn");
-    // declared before every process and endpoint of the prefix: their leftovers go at its drop
-    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let cfg = IpcConfig::new(&prefix).unwrap();
-    let names = cfg.names().unwrap();
-    runtime::iox_domain::prepare_root(&cfg.root).unwrap();
-    let node = NodeBuilder::new().config(&cfg.iceoryx2_config().unwrap()).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
-    // exactly the contract's settings but four publishers
-    let _state = node
-        .service_builder(&ServiceName::new(&names.state).unwrap())
-        .publish_subscribe::<StateSample>()
-        .history_size(1)
-        .subscriber_max_buffer_size(4)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(true)
-        .max_publishers(4)
-        .max_subscribers(4)
-        .create()
-        .unwrap();
-    for (what, cmd) in [("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "1"])), ("controller", controller_cmd(&prefix, &dir.join("c"), &["--plant-timeout-s", "1"]))] {
-        let t0 = Instant::now();
-        let out = run(what, cmd);
-        eprintln!("foreign settings: {what} refused after {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
-        expect_exit(what, &out, 2, &[&names.state, "max_publishers = 4", "requires 1"]);
-        // refused before anything was written
-        assert!(!dir.join(if what == "plant" { "p/plant.csv" } else { "c/trajectory.csv" }).exists());
+    type Squat = fn(&Node<ipc::Service>, &shared::contract::ServiceNames) -> Box<dyn std::any::Any>;
+    let squats: [(&str, Squat, &[&str]); 3] = [
+        ("four publishers", |node, names| {
+            let s = node
+                .service_builder(&ServiceName::new(&names.state).unwrap())
+                .publish_subscribe::<StateSample>()
+                .history_size(1)
+                .subscriber_max_buffer_size(4)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(true)
+                .max_publishers(4)
+                .max_subscribers(4)
+                .create()
+                .unwrap();
+            Box::new(s)
+        }, &["max_publishers = 4", "requires 1"]),
+        ("two nodes", |node, names| {
+            let s = node
+                .service_builder(&ServiceName::new(&names.state).unwrap())
+                .publish_subscribe::<StateSample>()
+                .history_size(1)
+                .subscriber_max_buffer_size(4)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(true)
+                .max_publishers(1)
+                .max_subscribers(4)
+                .max_nodes(2)
+                .create()
+                .unwrap();
+            Box::new(s)
+        }, &["max_nodes = another value", "requires 20"]),
+        ("an event deadline", |node, names| {
+            let s = node
+                .service_builder(&ServiceName::new(&names.state_ready).unwrap())
+                .event()
+                .max_notifiers(4)
+                .max_listeners(4)
+                .notifier_created_event(EventId::new(2))
+                .notifier_dropped_event(EventId::new(3))
+                .notifier_dead_event(EventId::new(4))
+                .deadline(Duration::from_millis(1500))
+                .create()
+                .unwrap();
+            Box::new(s)
+        }, &["deadline = 1.5s", "requires none"]),
+    ];
+    for (squat, make, words) in squats {
+        let dir = TempDir::new("foreign");
+        let prefix = unique_prefix("fgn");
+        // declared before every process and endpoint of the prefix: their leftovers go at its drop
+        let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+        let cfg = IpcConfig::new(&prefix).unwrap();
+        let names = cfg.names().unwrap();
+        runtime::iox_domain::prepare_root(&cfg.root).unwrap();
+        let node = NodeBuilder::new().config(&cfg.iceoryx2_config().unwrap()).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+        let squatted = make(&node, &names);
+        let service = if squat == "an event deadline" { &names.state_ready } else { &names.state };
+        for (what, cmd) in [("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "1"])), ("controller", controller_cmd(&prefix, &dir.join("c"), &["--plant-timeout-s", "1"]))] {
+            let t0 = Instant::now();
+            let out = run(what, cmd);
+            eprintln!("foreign settings ({squat}): {what} refused after {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
+            let mut expected = vec![service.as_str()];
+            expected.extend_from_slice(words);
+            expect_exit(&format!("{what}, {squat}"), &out, 2, &expected);
+            // refused before anything was written
+            assert!(!dir.join(if what == "plant" { "p/plant.csv" } else { "c/trajectory.csv" }).exists());
+        }
+        drop(squatted);
+        drop(node);
     }
 }
 

@@ -116,7 +116,7 @@ type Svc = ipc::Service;
 // The services' settings are the contract's (`shared::contract::qos`, one source for the Rust
 // endpoints, the C header's test and `docs/contract.md`); re-exported under their old names.
 pub use shared::contract::qos::{EV_DATA, EV_PEER_DEAD, EV_PEER_JOINED, EV_PEER_LEFT, SUBSCRIBER_BUFFER};
-use shared::contract::qos::{MAX_EVENT_PORTS, MAX_PUBLISHERS, MAX_SUBSCRIBERS, SAFE_OVERFLOW, STATE_HISTORY, SUBSCRIBER_MAX_BORROWED, TORQUE_HISTORY};
+use shared::contract::qos::{EVENT_MAX_NODES, MAX_EVENT_PORTS, MAX_PUBLISHERS, MAX_SUBSCRIBERS, PUBSUB_MAX_NODES, SAFE_OVERFLOW, STATE_HISTORY, SUBSCRIBER_MAX_BORROWED, TORQUE_HISTORY};
 
 /// Slice length of [`PlantEndpoint::wait_for_controller`] / [`ControllerEndpoint::wait_for_plant`]:
 /// between two slices the peer's presence is re-checked (with dead-node cleanup).

@@ -130,6 +130,8 @@ enum OpenFailure {
     Hung,
     /// The service exists with other settings than the contract's.
     Incompatible,
+    /// ...and iceoryx2 named the setting: (setting, what the contract requires).
+    Setting(&'static str, String),
     Other,
 }
 
@@ -161,6 +163,9 @@ fn open_retrying<T, E: std::fmt::Debug>(
             OpenFailure::Incompatible => {
                 return Err(IpcError::Incompatible { service: name.to_string(), detail: format!("{e:?}") })
             }
+            OpenFailure::Setting(setting, required) => {
+                return Err(IpcError::Settings { service: name.to_string(), setting, found: format!("another value (iceoryx2: {e:?})"), required })
+            }
             _ => return Err(IpcError::Setup { step, name: name.to_string(), detail: format!("{e:?}") }),
         }
         attempt += 1;
@@ -185,6 +190,7 @@ pub(super) fn open_pubsub<T: Payload>(
             .enable_safe_overflow(SAFE_OVERFLOW)
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(PUBSUB_MAX_NODES)
             .open_or_create()
     };
     let classify = |e: &E| match e {
@@ -201,6 +207,7 @@ pub(super) fn open_pubsub<T: Payload>(
             | OpenErr::DoesNotSupportRequestedAmountOfPublishers
             | OpenErr::DoesNotSupportRequestedAmountOfSubscribers,
         ) => OpenFailure::Incompatible,
+        E::PublishSubscribeOpenError(OpenErr::DoesNotSupportRequestedAmountOfNodes) => OpenFailure::Setting("max_nodes", PUBSUB_MAX_NODES.to_string()),
         _ => OpenFailure::Other,
     };
     let f = open_retrying(node, name, "open or create publish-subscribe service", open, classify)?;
@@ -218,12 +225,21 @@ pub(super) fn open_event(node: &Node<Svc>, name: &str) -> Result<event_factory::
             .notifier_created_event(EventId::new(EV_PEER_JOINED))
             .notifier_dropped_event(EventId::new(EV_PEER_LEFT))
             .notifier_dead_event(EventId::new(EV_PEER_DEAD))
+            .max_nodes(EVENT_MAX_NODES)
             .open_or_create()
     };
     let classify = |e: &E| match e {
         E::SystemInFlux | E::EventOpenError(OpenErr::IsMarkedForDestruction) => OpenFailure::Transient,
         E::EventOpenError(OpenErr::HangsInCreation) => OpenFailure::Hung,
         E::EventOpenError(OpenErr::IncompatibleMessagingPattern | OpenErr::IncompatibleAttributes) => OpenFailure::Incompatible,
+        E::EventOpenError(OpenErr::DoesNotSupportRequestedAmountOfNodes) => OpenFailure::Setting("max_nodes", EVENT_MAX_NODES.to_string()),
+        E::EventOpenError(OpenErr::DoesNotSupportRequestedAmountOfNotifiers) => OpenFailure::Setting("max_notifiers", MAX_EVENT_PORTS.to_string()),
+        E::EventOpenError(OpenErr::DoesNotSupportRequestedAmountOfListeners) => OpenFailure::Setting("max_listeners", MAX_EVENT_PORTS.to_string()),
+        E::EventOpenError(OpenErr::DoesNotSupportRequestedMaxEventId) => OpenFailure::Setting("event_id_max_value", format!(">= {EV_PEER_DEAD}")),
+        E::EventOpenError(OpenErr::IncompatibleDeadline) => OpenFailure::Setting("deadline", "none".into()),
+        E::EventOpenError(OpenErr::IncompatibleNotifierCreatedEvent) => OpenFailure::Setting("notifier_created_event", EV_PEER_JOINED.to_string()),
+        E::EventOpenError(OpenErr::IncompatibleNotifierDroppedEvent) => OpenFailure::Setting("notifier_dropped_event", EV_PEER_LEFT.to_string()),
+        E::EventOpenError(OpenErr::IncompatibleNotifierDeadEvent) => OpenFailure::Setting("notifier_dead_event", EV_PEER_DEAD.to_string()),
         _ => OpenFailure::Other,
     };
     let f = open_retrying(node, name, "open or create event service", open, classify)?;
@@ -239,7 +255,8 @@ pub(super) fn check_pubsub_settings<T: Payload>(
     history: usize,
 ) -> Result<pubsub_factory::PortFactory<Svc, T, ()>, IpcError> {
     let c = f.static_config();
-    let checks: [(&'static str, usize, usize); 5] = [
+    let checks: [(&'static str, usize, usize); 6] = [
+        ("max_nodes", c.max_nodes(), PUBSUB_MAX_NODES),
         ("max_publishers", c.max_publishers(), MAX_PUBLISHERS),
         ("max_subscribers", c.max_subscribers(), MAX_SUBSCRIBERS),
         ("history_size", c.history_size(), history),
@@ -257,12 +274,16 @@ pub(super) fn check_pubsub_settings<T: Payload>(
     Ok(f)
 }
 
-/// As [`check_pubsub_settings`], for an event service: port limits and the three event ids
-/// iceoryx2 emits on the peer's behalf (the waits rely on them).
+/// As [`check_pubsub_settings`], for an event service: port limits, the three event ids
+/// iceoryx2 emits on the peer's behalf (the waits rely on them), and no deadline (a notifier
+/// of a service with a deadline fails its notify once the deadline has passed, so a squatter's
+/// deadline would turn a stalled peer, a handled fault, into an IPC failure).
 pub(super) fn check_event_settings(f: event_factory::PortFactory<Svc>, name: &str) -> Result<event_factory::PortFactory<Svc>, IpcError> {
     let c = f.static_config();
     let id = |e: Option<EventId>| e.map_or("none".to_string(), |e| e.as_value().to_string());
-    let checks: [(&'static str, String, String); 5] = [
+    let checks: [(&'static str, String, String); 7] = [
+        ("max_nodes", c.max_nodes().to_string(), EVENT_MAX_NODES.to_string()),
+        ("deadline", c.deadline().map_or("none".to_string(), |d| format!("{d:?}")), "none".to_string()),
         ("max_notifiers", c.max_notifiers().to_string(), MAX_EVENT_PORTS.to_string()),
         ("max_listeners", c.max_listeners().to_string(), MAX_EVENT_PORTS.to_string()),
         ("notifier_created_event", id(c.notifier_created_event()), EV_PEER_JOINED.to_string()),
