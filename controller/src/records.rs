@@ -233,6 +233,9 @@ pub struct TrackingAccumulator {
     /// (t, error) of the window's steps with no later step at least as large: the front is
     /// the window's maximum.
     window: VecDeque<(f64, f64)>,
+    /// Its capacity: the steps 5 s of a conforming plant's time can hold. A plant whose time
+    /// does not advance would otherwise grow it for ever (the oldest entry goes first).
+    window_cap: usize,
     solve_ns: Histogram<u64>,
     max_solve_ns: u64,
     iterations: Histogram<u64>,
@@ -260,6 +263,7 @@ impl TrackingAccumulator {
             last: None,
             settled_since: None,
             window: VecDeque::with_capacity(window.min(1 << 20)),
+            window_cap: window.min(1 << 20),
             // up to 1000 s, 10^6 iterations, 10^9 steps; larger values saturate
             solve_ns: bounded_histogram(1_000_000_000_000),
             max_solve_ns: 0,
@@ -295,6 +299,9 @@ impl TrackingAccumulator {
         }
         while self.window.back().is_some_and(|&(_, e)| e <= err) {
             self.window.pop_back();
+        }
+        if self.window.len() >= self.window_cap {
+            self.window.pop_front();
         }
         self.window.push_back((r.t, err));
         while self.window.front().is_some_and(|&(t, _)| t < r.t - LAST_WINDOW_S + 1e-9) {
@@ -481,6 +488,20 @@ mod tests {
         let window = TrackingSummary::from_records(labels(), &restarted, None).max_position_error_last_5s_m;
         assert_eq!(running.max_position_error_last_5s_m, window);
         assert_eq!(running.steps, 1030);
+    }
+
+    /// A plant whose time stands still (a rig that sends a constant plant_time_s) with an error
+    /// that only falls: every step stays in the last-5-s window. The window keeps its capacity
+    /// instead of growing (it allocated on the loop, 16 bytes a step).
+    #[test]
+    fn the_window_does_not_grow_when_plant_time_stands_still() {
+        let mut acc = TrackingAccumulator::new(0.1);
+        let cap = acc.window.capacity();
+        for k in 0..100_000 {
+            acc.push(&record(1e300, 1.0 / (1.0 + k as f64)));
+        }
+        assert!(acc.window.len() <= acc.window_cap, "{} entries", acc.window.len());
+        assert_eq!(acc.window.capacity(), cap, "the window reallocated");
     }
 
     #[test]

@@ -331,7 +331,8 @@ pub enum ContractViolation {
         /// The verdict word found.
         found: u32,
     },
-    /// `plant_run_id` is zero (reserved for "no run").
+    /// A run id (`plant_run_id`, or a torque's `controller_run_id`) is zero (reserved for "no
+    /// run").
     ZeroRunId,
     /// A reserved field is not zero.
     Reserved,
@@ -353,7 +354,7 @@ impl fmt::Display for ContractViolation {
                     "verdict {found:#x} is not defined by this contract version"
                 )
             }
-            ContractViolation::ZeroRunId => write!(f, "plant_run_id is 0"),
+            ContractViolation::ZeroRunId => write!(f, "a run id is 0"),
             ContractViolation::Reserved => write!(f, "a reserved field is not zero"),
         }
     }
@@ -462,7 +463,7 @@ impl TorqueSample {
         if self._reserved != 0 {
             return Err(ContractViolation::Reserved);
         }
-        if self.plant_run_id == 0 {
+        if self.plant_run_id == 0 || self.controller_run_id == 0 {
             return Err(ContractViolation::ZeroRunId);
         }
         Ok(())
@@ -678,6 +679,11 @@ mod tests {
             bad.check_contract(),
             Err(ContractViolation::UnknownVerdict { .. })
         ));
+        // a torque of "no controller run" is not an answer (the plant applied it, counted as a
+        // reconnect)
+        let mut bad = t;
+        bad.controller_run_id = 0;
+        assert_eq!(bad.check_contract(), Err(ContractViolation::ZeroRunId));
     }
 
     #[test]
