@@ -94,7 +94,8 @@ pub(crate) struct Cli {
     /// Stop by itself after this many seconds (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub(crate) max_runtime_s: f64,
-    /// A Zenoh JSON5 configuration file applied first (the options above override its keys).
+    /// A Zenoh JSON5 configuration file (.json5 or .json, at most 1 MiB) applied first (the
+    /// options above override its keys).
     #[arg(long)]
     pub(crate) zenoh_config: Option<PathBuf>,
     #[command(flatten)]

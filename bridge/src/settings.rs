@@ -49,7 +49,8 @@ pub(crate) struct Settings {
     pub(crate) presence_interval: Duration,
     pub(crate) out: PathBuf,
     pub(crate) max_runtime_ns: Option<u64>,
-    pub(crate) zenoh_config: Option<PathBuf>,
+    /// `--zenoh-config`: its path and its text, read once (bounded) and parsed by `validate`.
+    pub(crate) zenoh_config: Option<(PathBuf, String)>,
     pub(crate) rt: RtArgs,
     pub(crate) contract_version: u32,
     pub(crate) security: LinkSecurity,
@@ -180,7 +181,11 @@ pub(crate) fn validate(cli: Cli) -> Result<Settings, BadOption> {
         return Err(BadOption::from(format!("--max-runtime-s: {} must be >= 0", cli.max_runtime_s)));
     }
     cli.rt.validate()?;
-    // last: the only check that reads files
+    // last: the checks that read files
+    let zenoh_config = match &cli.zenoh_config {
+        Some(p) => Some((p.clone(), read_zenoh_config(p)?)),
+        None => None,
+    };
     let security = link_security(&cli)?;
     Ok(Settings {
         side: match cli.role {
@@ -196,10 +201,39 @@ pub(crate) fn validate(cli: Cli) -> Result<Settings, BadOption> {
         presence_interval: Duration::from_millis(cli.presence_interval_ms),
         out: cli.out,
         max_runtime_ns: (cli.max_runtime_s > 0.0).then_some((cli.max_runtime_s * 1e9) as u64),
-        zenoh_config: cli.zenoh_config,
+        zenoh_config,
         rt: cli.rt,
         contract_version: cli.pretend_contract_version.unwrap_or(CONTRACT_VERSION),
         security,
+    })
+}
+
+/// Reads `--zenoh-config` like every other input file (a regular file of at most 1 MiB, a
+/// FIFO or device refused at once) and parses it, so that a bad file is refused before
+/// anything starts. JSON5 only (`.json5`, `.json` or no extension).
+fn read_zenoh_config(path: &std::path::Path) -> Result<String, BadOption> {
+    let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+    if !matches!(ext.as_deref(), None | Some("json5") | Some("json")) {
+        return Err(BadOption::from(format!("--zenoh-config {}: give a JSON5 file (.json5 or .json)", path.display())));
+    }
+    let text = runtime::files::read_bounded("--zenoh-config", path, runtime::files::MAX_CONFIG_BYTES).map_err(|e| e.to_string())?;
+    parse_zenoh_config(path, &text)?;
+    Ok(text)
+}
+
+fn parse_zenoh_config(path: &std::path::Path, text: &str) -> Result<zenoh::Config, BadOption> {
+    zenoh::Config::from_json5(text).map_err(|e| {
+        // Zenoh's parse errors can quote the input: a line of it, not the whole file
+        let mut why = e.to_string();
+        if why.len() > 300 {
+            let mut end = 300;
+            while !why.is_char_boundary(end) {
+                end -= 1;
+            }
+            why.truncate(end);
+            why.push_str("...");
+        }
+        BadOption::from(format!("--zenoh-config {}: {why}", path.display()))
     })
 }
 
@@ -209,7 +243,7 @@ pub(crate) fn json_list(v: &[String]) -> String {
 
 pub(crate) fn zenoh_config(s: &Settings) -> Result<zenoh::Config, BadOption> {
     let mut c = match &s.zenoh_config {
-        Some(p) => zenoh::Config::from_file(p).map_err(|e| format!("--zenoh-config {}: {e}", p.display()))?,
+        Some((p, text)) => parse_zenoh_config(p, text)?,
         None => zenoh::Config::default(),
     };
     let init = (s.reconnect_max_ms / 4).clamp(50, 500);

@@ -678,6 +678,34 @@ fn bad_arguments_exit_2_naming_the_option() {
         assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(needle), "{args:?}: {err}");
     }
+    // --zenoh-config is an input file like the others: bounded, never a FIFO or a device, and
+    // a parse error does not echo the file (it read /dev/zero to 24 GB, blocked for ever on a
+    // FIFO, and printed a 100 MB file back)
+    let dir = Scratch::new("zcfg");
+    let fifo = dir.join("z.json5");
+    testkit::mkfifo(&fifo);
+    let big = dir.join("big.json5");
+    std::fs::write(&big, vec![b'x'; (2 << 20) as usize]).unwrap();
+    let bad = dir.join("bad.json5");
+    std::fs::write(&bad, format!("{{ mode: \"peer\", {} }}", "x".repeat(200_000))).unwrap();
+    let yaml = dir.join("z.yaml");
+    std::fs::write(&yaml, "mode: peer\n").unwrap();
+    for (file, needle) in [("/dev/zero".into(), "character device"), (fifo, "FIFO"), (big, "bytes"), (bad, "--zenoh-config"), (yaml, "JSON5")] {
+        let t0 = Instant::now();
+        let out = Command::new(exe("bridge"))
+            .args(["--role", "plant-side", "--insecure", "--listen", "tcp/127.0.0.1:17997", "--out"])
+            .arg(dir.join("out"))
+            .arg("--zenoh-config")
+            .arg(&file)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--zenoh-config {}: {err}", file.display());
+        assert!(err.contains("--zenoh-config") && err.contains(needle), "--zenoh-config {}: {err}", file.display());
+        assert!(err.len() < 4096, "--zenoh-config {}: {} bytes of stderr", file.display(), err.len());
+        assert!(t0.elapsed() < Duration::from_secs(2), "--zenoh-config {}: {:?}", file.display(), t0.elapsed());
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
