@@ -676,6 +676,10 @@ fn wait_for_plant(endpoint: &mut ControllerEndpoint, timeout: Duration) -> Resul
     let give_up = Instant::now() + timeout;
     loop {
         notify::pet();
+        // a signal that came before the wait began does not wake it: look first
+        if signals::stop_requested() {
+            return Ok(false);
+        }
         let left = give_up.saturating_duration_since(Instant::now());
         let slice = alive_slice().map_or(left, |s| left.min(s));
         match endpoint.wait_for_plant(slice)? {

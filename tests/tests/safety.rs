@@ -295,6 +295,27 @@ fn a_stopped_plant_counts_its_skipped_periods_and_brakes_through_them() {
     assert!(v[best.1 - 1].abs() <= v[best.0].abs() + 1e-9 && w[best.1 - 1].abs() <= w[best.0].abs() + 1e-9, "the robot sped up while the plant was stopped");
 }
 
+/// SIGTERM at any moment of a controller's start-up ends it promptly with 143 (or it dies of
+/// the signal before its handler is in place). Sent at 0-60 ms in 5 ms steps, so the window
+/// between the handler's installation and the first wait for a plant is hit by design: a signal
+/// there was not seen until the 10 s wait for a plant ended.
+#[test]
+fn sigterm_during_start_up_ends_the_controller_promptly() {
+    let dir = TempDir::new("earlyterm");
+    for (i, delay_ms) in (0..=60).step_by(5).enumerate() {
+        let prefix = unique_prefix("etm");
+        let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join(format!("c{i}")), &["--plant-timeout-s", "30"]));
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        let t0 = Instant::now();
+        ctl.signal(libc::SIGTERM);
+        let out = ctl.finish();
+        let took = t0.elapsed();
+        // 143: its handler ran; None: SIGTERM's default action, before the handler existed
+        assert!(matches!(out.status.code(), Some(143) | None), "SIGTERM at {delay_ms} ms: {:?}\n{}", out.status, stderr(&out));
+        assert!(took < PROMPTLY, "SIGTERM at {delay_ms} ms: exited after {took:?}\n{}", stderr(&out));
+    }
+}
+
 /// Hostile inputs: a device, a FIFO, an oversized file, too many cases; each is refused with
 /// exit 2 naming the option, promptly, by every binary that reads it; a signal ends a wait.
 /// (At 202efe5 `--config /dev/zero` took gigabytes and a FIFO blocked past SIGTERM.)
