@@ -347,7 +347,7 @@ pub fn run(cases: &[CaseSpec], jobs: usize, out: &Path) -> Result<u8, CampaignEr
     // the file's order, whatever finished first
     done.sort_by_key(|f| cases.iter().position(|c| c.name == f.spec.name));
     let (table, json, all_pass) = report(&done, cases.len());
-    print!("{table}");
+    crate::say(format_args!("{table}"));
     let write = |name: &str, text: &str| runtime::files::write_atomic(&out.join(name), text).map_err(|e| CampaignError::Io { path: out.join(name), source: e });
     write("campaign.txt", &table)?;
     write("campaign.json", &(serde_json::to_string_pretty(&json).unwrap_or_default() + "\n"))?;

@@ -605,8 +605,7 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
         config_path: &s.config_path,
         verdicts: &verdicts,
     });
-    println!();
-    print!("{screen}");
+    say(format_args!("\n{screen}"));
     for e in &plot_errors {
         eprintln!("rehearse: figure: {e}");
     }
@@ -681,8 +680,8 @@ struct Banner<'a> {
 /// The opening lines: mode, law, scenario and prefix; the two hosts; the injected fault.
 fn print_banner(b: &Banner<'_>) {
     let (cli, config, realtime) = (b.cli, b.config, b.realtime);
-    println!(
-        "rehearse: {} mode{}, {} / {} / {} / {}, mass x{} inertia x{}, {} steps of {} s, prefix {}",
+    say(format_args!(
+        "rehearse: {} mode{}, {} / {} / {} / {}, mass x{} inertia x{}, {} steps of {} s, prefix {}\n",
         if realtime { "realtime" } else { "lockstep" },
         if realtime { format!(" at time scale {}", cli.time_scale) } else { String::new() },
         config.controller.formulation.name(),
@@ -694,21 +693,29 @@ fn print_banner(b: &Banner<'_>) {
         config.simulation.steps(),
         config.simulation.period_s,
         b.prefix,
-    );
+    ));
     if let Some(h) = b.hosts {
-        println!("rehearse: two hosts: {}; prefixes {} (A: plant) and {} (B: controller)", h.describe(), b.plant_prefix, b.ctl_prefix);
+        say(format_args!("rehearse: two hosts: {}; prefixes {} (A: plant) and {} (B: controller)\n", h.describe(), b.plant_prefix, b.ctl_prefix));
     }
     if let Some(f) = cli.fault {
-        println!(
-            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, README *Faults*)",
+        say(format_args!(
+            "rehearse: fault {} at step {}{}{}; plant detection bound {:.0} ms, controller {:.0} ms (plus slack, README *Faults*)\n",
             f.name(),
             cli.fault_step,
             if cli.fault_every > 0 { format!(" every {}", cli.fault_every) } else { String::new() },
             if b.fault_ms > 0.0 { format!(", {} ms", b.fault_ms) } else { String::new() },
             b.derived.plant_detect_bound_ms(realtime),
             b.derived.controller_detect_bound_ms()
-        );
+        ));
     }
+}
+
+/// Writes to stdout, ignoring a reader that went away (`rehearse | head`): the run and its
+/// files, report.md among them, do not depend on who reads the screen (println! panics there).
+fn say(text: std::fmt::Arguments<'_>) {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    let _ = out.write_fmt(text).and_then(|()| out.flush());
 }
 
 /// Where the merged timing comes from: the last plant's and controller's summaries and

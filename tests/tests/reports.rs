@@ -79,6 +79,31 @@ fn a_run_writes_an_attachable_report_and_failed_criteria_exit_5_after_writing_ev
     assert_eq!(read(&fail.join("trajectory.csv")).lines().count(), 6, "header and 5 rows");
 }
 
+/// A reader of the screen that goes away (`rehearse | head -c 10`) changes nothing: the run
+/// completes with exit 0 and report.md is written (println! panicked with exit 101 before it).
+#[test]
+fn a_closed_stdout_does_not_fail_the_run_or_lose_the_report() {
+    use std::io::Read;
+    let dir = TempDir::new("pipe");
+    let out = dir.join("run");
+    let mut c = rehearse(&["--out", out.to_str().unwrap()], &["--solver", "ipm"]);
+    c.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());
+    let mut child = c.spawn().unwrap();
+    let mut first = [0u8; 10];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap();
+    // the read end is closed here: every later write to stdout fails with EPIPE
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "rehearse did not end");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(status.code(), Some(0), "{status:?}");
+    assert!(read(&out.join("report.md")).contains("(exit 0)"), "report.md");
+}
+
 #[test]
 fn malformed_criteria_are_bad_input_before_anything_starts() {
     let dir = TempDir::new("badcrit");
