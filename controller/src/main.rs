@@ -7,7 +7,7 @@
 mod bench;
 mod run;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
@@ -399,8 +399,39 @@ wrote {}/bench.json and bench.txt", args.out.display());
     }
 }
 
+/// Why a single-file output (`--out FILE`) is not written over what is there.
+#[derive(Debug, thiserror::Error)]
+#[error("--out {}: {why}; it is not replaced (choose another name, or remove it)", path.display())]
+struct NotReplaceable {
+    path: PathBuf,
+    why: String,
+}
+
+/// A single-file JSON output replaces only an earlier output of its own kind (`is_ours`): an
+/// existing file of anything else (a recording, a configuration, another tool's output, a
+/// link, a FIFO) is refused before any work starts, so nothing already written is lost.
+fn check_replaceable(path: &Path, what: &str, is_ours: impl Fn(&serde_json::Value) -> bool) -> Result<(), NotReplaceable> {
+    let refuse = |why: String| NotReplaceable { path: path.to_path_buf(), why };
+    let md = match std::fs::symlink_metadata(path) {
+        Ok(md) => md,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(refuse(e.to_string())),
+    };
+    if !md.file_type().is_file() {
+        return Err(refuse(format!("is a {}", runtime::files::file_kind(&md.file_type()))));
+    }
+    let text = runtime::files::read_bounded("--out", path, runtime::files::MAX_TABLE_BYTES).map_err(|e| refuse(format!("exists and cannot be checked ({e})")))?;
+    match serde_json::from_str::<serde_json::Value>(&text) {
+        Ok(v) if is_ours(&v) => Ok(()),
+        _ => Err(refuse(format!("exists and is not an earlier {what}"))),
+    }
+}
+
 fn replay(args: ReplayArgs) -> ExitCode {
     let prepared = (|| -> Result<_, String> {
+        if let Some(out) = &args.out {
+            check_replaceable(out, "replay report", |v| v.get("compared").is_some() && v.get("max_abs_du").is_some()).map_err(|e| e.to_string())?;
+        }
         let config = args.scenario.resolve().map_err(|e| e.to_string())?;
         if !(args.tolerance.is_finite() && args.tolerance >= 0.0) {
             return Err(format!("--tolerance: {} must be finite and >= 0", args.tolerance));
@@ -443,6 +474,10 @@ fn build_table(args: TableArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let Err(e) = check_replaceable(&args.out, "ellipsoid table", |v| v.get("format").and_then(|f| f.as_str()) == Some(controller::table::FILE_FORMAT)) {
+        eprintln!("controller table: {e}");
+        return ExitCode::from(2);
+    }
     let spec = controller::law::model_spec(&config, config.controller.formulation, config.controller.vertices);
     let levels = controller::table::TableOptions::from_config(&config, spec.formulation).levels;
     let meter = report::progress::Meter::new("controller table", "levels", levels as u64, report::progress::Display::for_stderr(args.quiet));

@@ -201,6 +201,20 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     let (o, _) = replay(&dir.join("run/config.toml"), &[], &dir.join("never.json"));
     expect_exit("replay (not MCAP)", &o, 2, &["config.toml", "not an MCAP file"]);
     assert!(!dir.join("never.json").exists());
+    // --out replaces an earlier report (same.json, again), never the recording or the
+    // configuration it was given
+    let (o, _) = replay(&file, &["--config", config, "--solver", "clarabel"], &dir.join("same.json"));
+    expect_success("replay over its own earlier report", &o);
+    let before = (std::fs::read(&file).unwrap(), std::fs::read(config).unwrap());
+    for target in [file.as_path(), Path::new(config)] {
+        let t0 = std::time::Instant::now();
+        let mut c = command("controller");
+        c.arg("replay").arg(&file).args(["--config", config, "--solver", "clarabel", "--out"]).arg(target);
+        let o = run("controller replay", c);
+        expect_exit("replay --out over an input", &o, 2, &["--out", "not replaced"]);
+        assert!(t0.elapsed() < std::time::Duration::from_secs(1), "refused after {:?}", t0.elapsed());
+    }
+    assert_eq!((std::fs::read(&file).unwrap(), std::fs::read(config).unwrap()), before, "the recording and the configuration are untouched");
 }
 
 /// Writes an MCAP file with the Python writer: a channel with `schema` and metadata.
