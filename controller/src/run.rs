@@ -219,6 +219,7 @@ struct Session<'a> {
     plant_origin: u128,
     log_new_run: LogLimiter,
     log_foreign: LogLimiter,
+    log_behind: LogLimiter,
     /// The run-time assurance: certificate margins, estimates, `outside_design`.
     assurance: AssuranceMonitor,
     /// `--on-outside-design safe-state` after an event: safe-state commands from then on.
@@ -281,6 +282,7 @@ impl<'a> Session<'a> {
             plant_origin: 0,
             log_new_run: LogLimiter::new(1000),
             log_foreign: LogLimiter::new(1000),
+            log_behind: LogLimiter::new(1000),
             assurance: AssuranceMonitor::new(config),
             outside_safe: false,
             last_answer_from_law: false,
@@ -342,7 +344,11 @@ impl<'a> Session<'a> {
     /// action on the answer itself) is what the timing and safety claims rest on.
     fn handle(&mut self, endpoint: &mut ControllerEndpoint, sample: StateSample, received_ns: u64) -> Result<Handled, RunError> {
         let origin = endpoint.last_origin();
-        if self.plant_run != Some(sample.plant_run_id) && sample.check_contract().is_ok() {
+        // A new publisher whose sequence starts again is a new plant even under the same run id
+        // (a rig restarted with a fixed id): the old one's last seq must not refuse it. (A new
+        // publisher that goes on with the sequence, a restarted bridge, is the same run.)
+        let restarted_same_id = self.plant_run == Some(sample.plant_run_id) && origin != self.plant_origin && self.last_seq.is_some_and(|l| sample.seq <= l);
+        if (self.plant_run != Some(sample.plant_run_id) || restarted_same_id) && sample.check_contract().is_ok() {
             // A new plant run is accepted only when the previous plant is gone: declared lost,
             // or replaced (the state service allows one publisher, so another publisher id
             // means the previous plant's endpoint no longer exists). Another run id from the
@@ -392,6 +398,19 @@ impl<'a> Session<'a> {
             if why == Rejection::Sequence {
                 // Already answered: a repeat needs no second answer.
                 self.duplicates += 1;
+                let last = self.last_seq.unwrap_or(0);
+                if sample.seq < last {
+                    // not a repeat: the live plant's seq went back (a rig fault). Not answered,
+                    // so its own watchdog acts; said here, so the silence has a reason.
+                    if let Some(n) = self.log_behind.allow(received_ns) {
+                        eprintln!(
+                            "controller: not answering state {} of plant run {:#x}: behind the last answered seq {last} (the plant's sequence went back; restart it with a new run id){}",
+                            sample.seq,
+                            sample.plant_run_id,
+                            held_back_note(n)
+                        );
+                    }
+                }
                 return Ok(Handled::Continue);
             }
             // Not for the solver, but answered, so a lockstep plant is not left waiting; the

@@ -475,6 +475,53 @@ fn a_flood_of_foreign_plant_runs_is_ignored_and_the_log_stays_small() {
     assert!(err.contains("ignoring a state of plant run"), "{err}");
 }
 
+/// A plant restarted under the same run id (a new publisher whose seq starts again) is
+/// answered from its first state; a live plant whose seq goes back is not answered, and the
+/// controller says why. (The restarted plant's first 30 states went unanswered as repeats.)
+#[test]
+fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_is_named() {
+    let dir = TempDir::new("sameid");
+    let prefix = unique_prefix("sid");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("c"), &["--state-timeout-s", "30"]));
+    let run = new_run_id();
+    let z = [4.0, 2.0, -1.047, 0.0, 0.0];
+    let answer = |ep: &mut PlantEndpoint, seq: u64| -> bool {
+        loop {
+            match ep.wait_torque(Duration::from_secs(30)).unwrap() {
+                runtime::ipc::WaitResult::Received(t) if t.plant_run_id == run && t.answers_seq == seq => return true,
+                runtime::ipc::WaitResult::Received(_) => continue,
+                _ => return false,
+            }
+        }
+    };
+    {
+        let mut first = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+        assert!(first.wait_for_controller(Duration::from_secs(60)).unwrap(), "controller never appeared");
+        for k in 0..5 {
+            first.publish_state(&StateSample::new(run, k, k as f64 * 0.1, z, state_flags::LOCKSTEP)).unwrap();
+            assert!(answer(&mut first, k), "first plant, state {k} unanswered");
+        }
+    } // the first plant's endpoint is gone (a clean stop; a kill is found by the dead-node scan)
+    let mut second = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+    assert!(second.wait_for_controller(Duration::from_secs(60)).unwrap());
+    for k in 0..3 {
+        second.publish_state(&StateSample::new(run, k, k as f64 * 0.1, z, state_flags::LOCKSTEP)).unwrap();
+        assert!(answer(&mut second, k), "the restarted plant's state {k} (same run id) was not answered");
+    }
+    // the live plant's seq goes back: not answered, and said
+    second.publish_state(&StateSample::new(run, 1, 0.3, z, state_flags::LOCKSTEP)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    second.publish_state(&StateSample::new(run, 3, 0.3, z, state_flags::LOCKSTEP | state_flags::FINAL)).unwrap();
+    let out = ctl.finish();
+    drop(second);
+    expect_success("controller", &out);
+    let s = read_json(&dir.join("c/summary.json"));
+    assert_eq!(u64_at(&s, "/answered"), 8, "{s}");
+    let err = stderr(&out);
+    assert!(err.contains("not answering state 1") && err.contains("went back"), "{err}");
+}
+
 /// A prefix whose Unix socket paths would not fit is refused at validation, naming --prefix
 /// and the limit. (At 202efe5 53-64 characters passed and failed at run time, exit 1.)
 #[test]
