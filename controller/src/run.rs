@@ -663,7 +663,9 @@ pub enum RunError {
 fn endpoint_message(e: &IpcError) -> String {
     match e {
         IpcError::Domain(d) => d.to_string(),
-        other => format!("--prefix: {other}"),
+        // bad input (exit 2) names the option; a failure (exit 1) is not the option's fault
+        IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. } => format!("--prefix: {e}"),
+        other => other.to_string(),
     }
 }
 
