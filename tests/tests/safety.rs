@@ -176,36 +176,25 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
 fn services_created_by_a_foreign_participant_with_other_settings_are_refused() {
     use iceoryx2::prelude::*;
     type Squat = fn(&Node<ipc::Service>, &shared::contract::ServiceNames) -> Box<dyn std::any::Any>;
+    /// The state service with the contract's settings but these two limits.
+    fn state_service(node: &Node<ipc::Service>, names: &shared::contract::ServiceNames, max_publishers: usize, max_nodes: usize) -> Box<dyn std::any::Any> {
+        let s = node
+            .service_builder(&ServiceName::new(&names.state).unwrap())
+            .publish_subscribe::<StateSample>()
+            .history_size(1)
+            .subscriber_max_buffer_size(4)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .max_publishers(max_publishers)
+            .max_subscribers(4)
+            .max_nodes(max_nodes)
+            .create()
+            .unwrap();
+        Box::new(s)
+    }
     let squats: [(&str, Squat, &[&str]); 3] = [
-        ("four publishers", |node, names| {
-            let s = node
-                .service_builder(&ServiceName::new(&names.state).unwrap())
-                .publish_subscribe::<StateSample>()
-                .history_size(1)
-                .subscriber_max_buffer_size(4)
-                .subscriber_max_borrowed_samples(2)
-                .enable_safe_overflow(true)
-                .max_publishers(4)
-                .max_subscribers(4)
-                .create()
-                .unwrap();
-            Box::new(s)
-        }, &["max_publishers = 4", "requires 1"]),
-        ("two nodes", |node, names| {
-            let s = node
-                .service_builder(&ServiceName::new(&names.state).unwrap())
-                .publish_subscribe::<StateSample>()
-                .history_size(1)
-                .subscriber_max_buffer_size(4)
-                .subscriber_max_borrowed_samples(2)
-                .enable_safe_overflow(true)
-                .max_publishers(1)
-                .max_subscribers(4)
-                .max_nodes(2)
-                .create()
-                .unwrap();
-            Box::new(s)
-        }, &["max_nodes = another value", "requires 20"]),
+        ("four publishers", |node, names| state_service(node, names, 4, 20), &["max_publishers = 4", "requires 1"]),
+        ("two nodes", |node, names| state_service(node, names, 1, 2), &["max_nodes = another value", "requires 20"]),
         ("an event deadline", |node, names| {
             let s = node
                 .service_builder(&ServiceName::new(&names.state_ready).unwrap())
