@@ -603,7 +603,7 @@ fn offline(args: OfflineArgs) -> ExitCode {
         }
         Err(e) => {
             eprintln!("controller offline: {e}");
-            ExitCode::from(1)
+            ExitCode::from(e.exit_code())
         }
     }
 }

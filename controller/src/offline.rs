@@ -49,6 +49,21 @@ pub enum OfflineError {
     Io { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Figure(#[from] report::PlotError),
+    /// `--out` is claimed by a live process, or a file in it is not a regular file.
+    #[error(transparent)]
+    Output(#[from] runtime::files::OutputError),
+}
+
+impl OfflineError {
+    /// 2 for an `--out` in use by a live process or holding something other than a file
+    /// where a record goes (bad input), 1 for every other failure.
+    pub fn exit_code(&self) -> u8 {
+        use runtime::files::OutputError;
+        match self {
+            OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
+            _ => 1,
+        }
+    }
 }
 
 impl OfflineError {
@@ -206,7 +221,8 @@ struct OfflineSummary<'a> {
 /// Runs every case, writing `out/<case>/trajectory.csv`, `out/summary.json` and the figures.
 /// The summary is rewritten after each case, so an interrupted run leaves a valid file.
 pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, OfflineError> {
-    fs::create_dir_all(&run.out).map_err(OfflineError::io(&run.out))?;
+    // as every run's --out: not the folder of a live plant, controller or other offline run
+    let _claim = runtime::files::OutDir::claim("--out", &run.out, "offline")?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
     for (i, case) in run.cases.iter().enumerate() {
@@ -214,7 +230,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
         let dir = run.out.join(&name);
         fs::create_dir_all(&dir).map_err(OfflineError::io(&dir))?;
         let csv_path = dir.join("trajectory.csv");
-        let file = fs::File::create(&csv_path).map_err(OfflineError::io(&csv_path))?;
+        let file = runtime::files::create_regular(&csv_path)?;
         let mut csv = BufWriter::new(file);
         writeln!(csv, "{CSV_HEADER}").map_err(OfflineError::io(&csv_path))?;
         let mut controller = run.law.make(config, None)?;

@@ -132,11 +132,20 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
     let files = [pout.join("plant.csv"), pout.join("summary.json"), cout.join("trajectory.csv")];
     let before: Vec<Vec<u8>> = files.iter().map(|f| if f.exists() { snap(f) } else { Vec::new() }).collect();
     let other = unique_prefix("dupo");
-    let cases: [(&str, Command, &str); 4] = [
+    let offline_into = |out: &Path| {
+        let mut c = command("controller");
+        c.args(["offline", "--solver", "ipm", "--duration", "0.3", "--out"]).arg(out);
+        c
+    };
+    let cases: [(&str, Command, &str); 7] = [
         ("plant, same prefix and --out", plant_cmd(&prefix, &pout, &["--controller-timeout-s", "1"]), "--prefix"),
         ("plant, same --out", plant_cmd(&other, &pout, &["--controller-timeout-s", "1"]), "--out"),
         ("controller, same prefix and --out", controller_cmd(&prefix, &cout, &["--plant-timeout-s", "1"]), "--prefix"),
         ("controller, same --out", controller_cmd(&other, &cout, &["--plant-timeout-s", "1"]), "--out"),
+        // another role in a live run's folder: its summary.json would replace the run's
+        ("controller into the live plant's --out", controller_cmd(&other, &pout, &["--plant-timeout-s", "1"]), "in use by a live plant"),
+        ("offline into the live plant's --out", offline_into(&pout), "in use by a live plant"),
+        ("offline into the live controller's --out", offline_into(&cout), "in use by a live controller"),
     ];
     for (what, cmd, names) in cases {
         let t0 = Instant::now();

@@ -8,8 +8,8 @@
 //! * **Output directories** are claimed with [`OutDir::claim`] before anything in them is
 //!   created, opened for writing or truncated: an exclusive `flock` on `<dir>/.<role>.lock`,
 //!   held for the process's life (the kernel drops it when the process dies, `kill -9`
-//!   included). A second process of the same role on the same directory is refused, so it
-//!   cannot damage the live run's records.
+//!   included). A second process on the same directory, of the same role or another, is
+//!   refused, so it cannot damage the live run's records.
 //! * **Record files** ([`RowFile`]) take one whole row per `write(2)`; when a write fails
 //!   (full disk: a partial write, then `ENOSPC`) the file is cut back to its last whole row and
 //!   the error names the file and the row, so a row on disk is whole or absent.
@@ -155,7 +155,7 @@ pub enum OutputError {
     InUse {
         option: &'static str,
         path: PathBuf,
-        role: &'static str,
+        role: String,
         pid: String,
     },
     #[error("{path}: is a {kind}, not a regular file")]
@@ -192,12 +192,14 @@ impl OutDir {
         if unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
             let err = io::Error::last_os_error();
             if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
-                let mut pid = String::new();
-                let _ = (&lock).take(32).read_to_string(&mut pid);
-                let pid = pid.trim();
-                return Err(OutputError::InUse { option, path: dir.to_path_buf(), role, pid: if pid.is_empty() { "unknown".into() } else { pid.into() } });
+                return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.into(), pid: holder(&lock) });
             }
             return Err(io(err));
+        }
+        // A live process of another role in the same directory would write its summary.json
+        // (and figures) over ours, or we over its: one live role per directory.
+        if let Some((other, pid)) = live_other_role(dir, role) {
+            return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid });
         }
         // ours now: say who holds it (for the message a refused process prints)
         let _ = lock.set_len(0).and_then(|_| lock.write_all(format!("{}\n", std::process::id()).as_bytes()));
@@ -211,6 +213,33 @@ impl OutDir {
     pub fn join(&self, name: &str) -> PathBuf {
         self.path.join(name)
     }
+}
+
+/// The pid written in a held lock file ("unknown" when it has none yet).
+fn holder(lock: &File) -> String {
+    let mut pid = String::new();
+    let _ = lock.take(32).read_to_string(&mut pid);
+    let pid = pid.trim();
+    if pid.is_empty() { "unknown".into() } else { pid.into() }
+}
+
+/// Another role's lock in `dir` that a live process holds: (role, pid).
+fn live_other_role(dir: &Path, role: &str) -> Option<(String, String)> {
+    use std::os::fd::AsRawFd;
+    for entry in std::fs::read_dir(dir).ok()?.flatten() {
+        let name = entry.file_name();
+        let Some(other) = name.to_str().and_then(|n| n.strip_prefix('.')).and_then(|n| n.strip_suffix(".lock")) else { continue };
+        if other == role || other.is_empty() {
+            continue;
+        }
+        let Ok(f) = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC).open(entry.path()) else { continue };
+        // SAFETY: flock on a descriptor we own; LOCK_NB never blocks. A shared lock we get is
+        // dropped with the file at the end of this iteration.
+        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } != 0 && io::Error::last_os_error().raw_os_error() == Some(libc::EWOULDBLOCK) {
+            return Some((other.to_string(), holder(&f)));
+        }
+    }
+    None
 }
 
 /// Creates (or truncates) a regular output file, refusing FIFOs, devices and symbolic links
@@ -402,15 +431,19 @@ mod tests {
     }
 
     #[test]
-    fn an_output_directory_has_one_live_owner_per_role() {
+    fn an_output_directory_has_one_live_owner_of_any_role() {
         let d = scratch("out");
         let a = OutDir::claim("--out", &d, "plant").unwrap();
         let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
         assert!(e.contains("in use by a live plant") && e.contains(&std::process::id().to_string()), "{e}");
-        // another role may share the directory
-        let _c = OutDir::claim("--out", &d, "controller").unwrap();
+        // nor may another role share it while the plant lives (both write summary.json)
+        let e = OutDir::claim("--out", &d, "controller").unwrap_err().to_string();
+        assert!(e.contains("in use by a live plant"), "{e}");
         drop(a);
-        let _b = OutDir::claim("--out", &d, "plant").unwrap();
+        // a stale lock of another role (its process gone) does not hold the directory
+        let _c = OutDir::claim("--out", &d, "controller").unwrap();
+        let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
+        assert!(e.contains("in use by a live controller"), "{e}");
     }
 
     #[test]
