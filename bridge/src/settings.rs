@@ -158,7 +158,11 @@ pub(crate) fn validate(cli: Cli) -> Result<Settings, BadOption> {
                     None => format!("{opt}: {e:?}: this build has the TLS and TCP transports only (tls/ADDR:PORT; tcp/ADDR:PORT with --insecure)"),
                 }));
             };
-            let addr = addr.split(['?', '#']).next().unwrap_or("");
+            // Zenoh lets an endpoint's parameters override the link's configuration
+            // (`#enable_mtls=false` turned mutual authentication off): none are accepted
+            if addr.contains(['?', '#']) {
+                return Err(BadOption::from(format!("{opt}: {e:?}: endpoint parameters ('?' or '#') are not accepted: the link's settings are the bridge's ({scheme}ADDR:PORT)")));
+            }
             let port_ok = addr.rsplit_once(':').is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p > 0));
             if !port_ok {
                 return Err(BadOption::from(format!("{opt}: {e:?}: expected {scheme}ADDR:PORT with a port in 1..=65535")));

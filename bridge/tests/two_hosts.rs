@@ -661,7 +661,7 @@ fn an_unreachable_far_end_looks_like_no_controller() {
 /// Bad arguments: exit 2, the message names the option.
 #[test]
 fn bad_arguments_exit_2_naming_the_option() {
-    let cases: [(&[&str], &str); 8] = [
+    let cases: [(&[&str], &str); 10] = [
         (&["--role", "plant-side", "--insecure"], "--listen / --connect"),
         // checked before anything opens: the listen port is never bound
         (&["--role", "plant-side", "--insecure", "--listen", "tcp/127.0.0.1:17999", "--out", "/dev/null/bridge"], "--out /dev/null/bridge"),
@@ -671,6 +671,9 @@ fn bad_arguments_exit_2_naming_the_option() {
         (&["--role", "controller-side", "--insecure", "--connect", "tcp/127.0.0.1:7447", "--key-base", "labmate/*"], "--key-base"),
         (&["--role", "plant-side", "--listen", "tcp/127.0.0.1:7447"], "plain TCP needs --insecure"),
         (&["--role", "plant-side", "--insecure", "--listen", "tls/127.0.0.1:7447"], "--insecure is plain TCP"),
+        // an endpoint's parameters override the link's settings (mutual TLS off)
+        (&["--role", "plant-side", "--listen", "tls/127.0.0.1:7447#enable_mtls=false"], "endpoint parameters"),
+        (&["--role", "controller-side", "--connect", "tls/127.0.0.1:7447?iface=lo"], "endpoint parameters"),
     ];
     for (args, needle) in cases {
         let out = Command::new(exe("bridge")).args(args).stdin(Stdio::null()).output().unwrap();

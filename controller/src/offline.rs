@@ -228,7 +228,13 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
     for (i, case) in run.cases.iter().enumerate() {
         let name = case_name(case);
         let dir = run.out.join(&name);
-        fs::create_dir_all(&dir).map_err(OfflineError::io(&dir))?;
+        // a case folder is an output folder too: not a link, not a live run's
+        if let Ok(md) = fs::symlink_metadata(&dir) {
+            if !md.is_dir() {
+                return Err(runtime::files::OutputError::NotRegular { path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
+            }
+        }
+        let _case_claim = runtime::files::OutDir::claim("--out", &dir, "offline")?;
         let csv_path = dir.join("trajectory.csv");
         let file = runtime::files::create_regular(&csv_path)?;
         let mut csv = BufWriter::new(file);

@@ -403,8 +403,12 @@ impl Recording {
 }
 
 /// Runs `f`, turning a panic into its message, without the panic hook's report on stderr
-/// (the caller reports it as an error). For single-threaded callers: the hook is global.
+/// (the caller reports it as an error). The hook is global: while `f` runs, another thread's
+/// panic is not reported either (its unwinding is unchanged).
 fn quietly_catching_panics<R>(f: impl FnOnce() -> R) -> Result<R, String> {
+    // one swap at a time: two readers interleaving take/set would leave the silent hook in
+    static SWAP: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = SWAP.lock().unwrap_or_else(|p| p.into_inner());
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));

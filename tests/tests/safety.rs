@@ -176,6 +176,35 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
     assert_outputs_parseable(dir.path());
 }
 
+/// `controller offline` writes a folder per case under its --out: a case folder that is a live
+/// run's (here held by this test as a controller's), or a link, is refused like --out itself,
+/// and nothing in it changes. (Offline claimed only --out and rewrote the live trajectory.csv.)
+#[test]
+fn offline_refuses_a_case_folder_that_is_a_live_run_or_a_link() {
+    let dir = TempDir::new("offcase");
+    let out = dir.join("x");
+    let case = out.join("m1.000_i1.000");
+    let live = runtime::files::OutDir::claim("--out", &case, "controller").unwrap();
+    std::fs::write(case.join("trajectory.csv"), "LIVE CONTROLLER DATA\n").unwrap();
+    let offline = |out: &Path| {
+        let mut c = command("controller");
+        c.args(["offline", "--solver", "ipm", "--mass-scale", "1", "--inertia-scale", "1", "--duration", "0.3", "--out"]).arg(out);
+        run("controller offline", c)
+    };
+    expect_exit("offline over a live case folder", &offline(&out), 2, &["in use by a live controller"]);
+    assert_eq!(std::fs::read_to_string(case.join("trajectory.csv")).unwrap(), "LIVE CONTROLLER DATA\n");
+    drop(live);
+    // a link in a case folder's place, to a folder holding a file
+    let elsewhere = dir.join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    std::fs::write(elsewhere.join("trajectory.csv"), "KEEP\n").unwrap();
+    let out2 = dir.join("y");
+    std::fs::create_dir_all(&out2).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, out2.join("m1.000_i1.000")).unwrap();
+    expect_exit("offline through a linked case folder", &offline(&out2), 2, &["symbolic link"]);
+    assert_eq!(std::fs::read_to_string(elsewhere.join("trajectory.csv")).unwrap(), "KEEP\n");
+}
+
 /// A foreign participant that creates a service first with other settings is refused: exit 2
 /// naming the service and the setting. Three squats: more publishers (which would let a second
 /// plant in; at 202efe5 two live plants were accepted: 601 reconnects), fewer nodes (the second

@@ -178,6 +178,7 @@ impl OutDir {
         let io = |source| OutputError::Io { option, path: dir.to_path_buf(), source };
         std::fs::create_dir_all(dir).map_err(io)?;
         let lock_path = dir.join(format!(".{role}.lock"));
+        let created = std::fs::symlink_metadata(&lock_path).is_err();
         let mut lock = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -199,6 +200,11 @@ impl OutDir {
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
         if let Some((other, pid)) = live_other_role(dir, role) {
+            // refused: nothing of ours stays in the live run's folder (a lock file left there
+            // would make it look like a run of this role, e.g. to --keep-runs)
+            if created {
+                let _ = std::fs::remove_file(&lock_path);
+            }
             return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid });
         }
         // ours now: say who holds it (for the message a refused process prints)
@@ -439,6 +445,7 @@ mod tests {
         // nor may another role share it while the plant lives (both write summary.json)
         let e = OutDir::claim("--out", &d, "controller").unwrap_err().to_string();
         assert!(e.contains("in use by a live plant"), "{e}");
+        assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file in the live folder");
         drop(a);
         // a stale lock of another role (its process gone) does not hold the directory
         let _c = OutDir::claim("--out", &d, "controller").unwrap();

@@ -155,6 +155,14 @@ pub fn point_latest(root: &Path, dir: &Path) -> io::Result<()> {
     })
 }
 
+/// Whether `dir` holds a lock file of another role: then it is not (only) this role's run,
+/// and pruning must not take it.
+fn has_other_role_lock(dir: &Path, role: &str) -> bool {
+    std::fs::read_dir(dir).map_or(true, |d| {
+        d.flatten().any(|e| e.file_name().to_str().and_then(|n| n.strip_prefix('.')).and_then(|n| n.strip_suffix(".lock")).is_some_and(|r| !r.is_empty() && r != role))
+    })
+}
+
 /// Removes this role's runs beyond the `keep` newest; skips (and reports) what it cannot.
 fn prune(root: &Path, keep: usize, role: &str) -> Vec<PathBuf> {
     let lock_name = format!(".{role}.lock");
@@ -163,7 +171,7 @@ fn prune(root: &Path, keep: usize, role: &str) -> Vec<PathBuf> {
             .filter_map(|e| e.ok())
             .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
             .filter_map(|e| Some((run_key(e.file_name().to_str()?)?, e.path())))
-            .filter(|(_, p)| p.join(&lock_name).is_file())
+            .filter(|(_, p)| p.join(&lock_name).is_file() && !has_other_role_lock(p, role))
             .collect(),
         Err(e) => {
             eprintln!("{role}: --keep-runs: cannot list {}: {e}", root.display());
@@ -241,10 +249,16 @@ mod tests {
         std::fs::create_dir(&ctrl).unwrap();
         std::fs::write(ctrl.join(".controller.lock"), "").unwrap();
         std::fs::create_dir(root.join("notes")).unwrap();
+        // the oldest folder holds a plant's lock and a controller's: not the plant's alone
+        let shared = root.join("20190101T000000Z");
+        std::fs::create_dir(&shared).unwrap();
+        std::fs::write(shared.join(".plant.lock"), "").unwrap();
+        std::fs::write(shared.join(".controller.lock"), "").unwrap();
 
         let (a, removed) = claim_new_run(&root, 2, "plant").unwrap();
         // 4 plant runs, keep 2: the two oldest go, but the claimed one stays
         assert_eq!(removed, vec![old[0].clone()]);
+        assert!(shared.is_dir(), "a folder with another role's lock was pruned");
         assert!(old[1].is_dir() && old[2].is_dir() && ctrl.is_dir() && root.join("notes").is_dir());
         assert!(a.path().starts_with(&root) && run_key(a.path().file_name().unwrap().to_str().unwrap()).is_some());
         // same second: a numbered name, never the live one
