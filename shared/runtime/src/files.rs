@@ -179,23 +179,9 @@ impl OutDir {
         std::fs::create_dir_all(dir).map_err(io)?;
         let lock_path = dir.join(format!(".{role}.lock"));
         let created = std::fs::symlink_metadata(&lock_path).is_err();
-        let mut lock = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .mode(0o644)
-            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
-            .open(&lock_path)
-            .map_err(io)?;
-        use std::os::fd::AsRawFd;
-        // SAFETY: flock on a descriptor we own; LOCK_NB never blocks.
-        if unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let err = io::Error::last_os_error();
-            if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
-                return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.into(), pid: holder(&lock) });
-            }
-            return Err(io(err));
+        let mut lock = open_lock(&lock_path, true).map_err(io)?;
+        if !try_flock(&lock, true).map_err(io)? {
+            return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.into(), pid: holder(&lock) });
         }
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
@@ -229,19 +215,48 @@ fn holder(lock: &File) -> String {
     if pid.is_empty() { "unknown".into() } else { pid.into() }
 }
 
-/// Another role's lock in `dir` that a live process holds: (role, pid).
-fn live_other_role(dir: &Path, role: &str) -> Option<(String, String)> {
+/// The role whose lock file `name` is (`.<role>.lock`).
+pub(crate) fn lock_role(name: &std::ffi::OsStr) -> Option<&str> {
+    name.to_str()?.strip_prefix('.')?.strip_suffix(".lock").filter(|r| !r.is_empty())
+}
+
+/// Opens a lock file without following a link or blocking; `create` for the claimant.
+pub(crate) fn open_lock(path: &Path, create: bool) -> io::Result<File> {
+    std::fs::OpenOptions::new()
+        .read(true)
+        .write(create)
+        .create(create)
+        .truncate(false)
+        .mode(0o644)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+}
+
+/// Takes `file`'s flock without waiting (exclusive, or shared to only probe it): false when a
+/// live process holds it. Dropping the file releases it.
+pub(crate) fn try_flock(file: &File, exclusive: bool) -> io::Result<bool> {
     use std::os::fd::AsRawFd;
+    let mode = if exclusive { libc::LOCK_EX } else { libc::LOCK_SH };
+    // SAFETY: flock on a descriptor we own; LOCK_NB never blocks.
+    if unsafe { libc::flock(file.as_raw_fd(), mode | libc::LOCK_NB) } == 0 {
+        return Ok(true);
+    }
+    let e = io::Error::last_os_error();
+    if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
+        Ok(false)
+    } else {
+        Err(e)
+    }
+}
+
+/// Another role's lock in `dir` that a live process holds: (role, pid). Probed with a shared
+/// lock, so two claimants probing at once do not take each other for live runs.
+fn live_other_role(dir: &Path, role: &str) -> Option<(String, String)> {
     for entry in std::fs::read_dir(dir).ok()?.flatten() {
         let name = entry.file_name();
-        let Some(other) = name.to_str().and_then(|n| n.strip_prefix('.')).and_then(|n| n.strip_suffix(".lock")) else { continue };
-        if other == role || other.is_empty() {
-            continue;
-        }
-        let Ok(f) = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC).open(entry.path()) else { continue };
-        // SAFETY: flock on a descriptor we own; LOCK_NB never blocks. A shared lock we get is
-        // dropped with the file at the end of this iteration.
-        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } != 0 && io::Error::last_os_error().raw_os_error() == Some(libc::EWOULDBLOCK) {
+        let Some(other) = lock_role(&name).filter(|r| *r != role) else { continue };
+        let Ok(f) = open_lock(&entry.path(), false) else { continue };
+        if try_flock(&f, false).is_ok_and(|free| !free) {
             return Some((other.to_string(), holder(&f)));
         }
     }

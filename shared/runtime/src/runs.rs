@@ -7,16 +7,13 @@
 //! nor anything else in `DIR`. Naming, claiming and pruning happen under an exclusive lock on
 //! `DIR/.runs.lock`, so processes sharing a root cannot prune a run that is being created.
 
-use std::fs::File;
 use std::io;
-use std::os::fd::AsRawFd;
-use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
 use shared::config::ConfigError;
 
-use crate::files::{OutDir, OutputError};
+use crate::files::{lock_role, open_lock, try_flock, OutDir, OutputError};
 
 /// Default of `--keep-runs`.
 pub const DEFAULT_KEEP_RUNS: usize = 20;
@@ -79,30 +76,6 @@ pub fn run_key(name: &str) -> Option<(String, u32)> {
     (b.len() == 16 && digits(0..8) && b[8] == b'T' && digits(9..15) && b[15] == b'Z').then(|| (stamp.to_string(), n))
 }
 
-fn try_flock(file: &File) -> io::Result<bool> {
-    // SAFETY: flock on a descriptor we own; LOCK_NB never blocks.
-    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
-        return Ok(true);
-    }
-    let e = io::Error::last_os_error();
-    if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
-        Ok(false)
-    } else {
-        Err(e)
-    }
-}
-
-fn open_lock(path: &Path, create: bool) -> io::Result<File> {
-    std::fs::OpenOptions::new()
-        .read(true)
-        .write(create)
-        .create(create)
-        .truncate(false)
-        .mode(0o644)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
-        .open(path)
-}
-
 /// Creates and claims a new run folder under `root`, then removes this role's runs beyond the
 /// `keep` newest (see the module docs). Returns the claim and the folders removed.
 pub fn claim_new_run(root: &Path, keep: usize, role: &'static str) -> Result<(OutDir, Vec<PathBuf>), OutputError> {
@@ -114,7 +87,7 @@ pub fn claim_new_run(root: &Path, keep: usize, role: &'static str) -> Result<(Ou
     let lock_path = root.join(".runs.lock");
     let root_lock = open_lock(&lock_path, true).map_err(io(&lock_path))?;
     let give_up = Instant::now() + ROOT_LOCK_WAIT;
-    while !try_flock(&root_lock).map_err(io(&lock_path))? {
+    while !try_flock(&root_lock, true).map_err(io(&lock_path))? {
         if Instant::now() >= give_up {
             let source = io::Error::new(io::ErrorKind::WouldBlock, format!("{} held by another process for over {ROOT_LOCK_WAIT:?}", lock_path.display()));
             return Err(OutputError::Io { option: "--out-root", path: root.to_path_buf(), source });
@@ -159,7 +132,7 @@ pub fn point_latest(root: &Path, dir: &Path) -> io::Result<()> {
 /// and pruning must not take it.
 fn has_other_role_lock(dir: &Path, role: &str) -> bool {
     std::fs::read_dir(dir).map_or(true, |d| {
-        d.flatten().any(|e| e.file_name().to_str().and_then(|n| n.strip_prefix('.')).and_then(|n| n.strip_suffix(".lock")).is_some_and(|r| !r.is_empty() && r != role))
+        d.flatten().any(|e| lock_role(&e.file_name()).is_some_and(|r| r != role))
     })
 }
 
@@ -183,7 +156,7 @@ fn prune(root: &Path, keep: usize, role: &str) -> Vec<PathBuf> {
     let mut removed = Vec::new();
     for (_, path) in runs.into_iter().take(excess) {
         // a live process of this role still writes there: never pull a run from under it
-        let free = open_lock(&path.join(&lock_name), false).and_then(|f| try_flock(&f));
+        let free = open_lock(&path.join(&lock_name), false).and_then(|f| try_flock(&f, true));
         match free {
             Ok(true) => match std::fs::remove_dir_all(&path) {
                 Ok(()) => removed.push(path),
