@@ -232,10 +232,9 @@ pub struct TrackingAccumulator {
     settled_since: Option<f64>,
     /// (t, error) of the window's steps with no later step at least as large: the front is
     /// the window's maximum.
+    /// Bounded by its capacity, the steps 5 s of a conforming plant's time can hold: a plant
+    /// whose time does not advance would otherwise grow it for ever (the oldest entry goes).
     window: VecDeque<(f64, f64)>,
-    /// Its capacity: the steps 5 s of a conforming plant's time can hold. A plant whose time
-    /// does not advance would otherwise grow it for ever (the oldest entry goes first).
-    window_cap: usize,
     solve_ns: Histogram<u64>,
     max_solve_ns: u64,
     iterations: Histogram<u64>,
@@ -263,7 +262,6 @@ impl TrackingAccumulator {
             last: None,
             settled_since: None,
             window: VecDeque::with_capacity(window.min(1 << 20)),
-            window_cap: window.min(1 << 20),
             // up to 1000 s, 10^6 iterations, 10^9 steps; larger values saturate
             solve_ns: bounded_histogram(1_000_000_000_000),
             max_solve_ns: 0,
@@ -300,7 +298,7 @@ impl TrackingAccumulator {
         while self.window.back().is_some_and(|&(_, e)| e <= err) {
             self.window.pop_back();
         }
-        if self.window.len() >= self.window_cap {
+        if self.window.len() == self.window.capacity() {
             self.window.pop_front();
         }
         self.window.push_back((r.t, err));
@@ -500,7 +498,7 @@ mod tests {
         for k in 0..100_000 {
             acc.push(&record(1e300, 1.0 / (1.0 + k as f64)));
         }
-        assert!(acc.window.len() <= acc.window_cap, "{} entries", acc.window.len());
+        assert!(acc.window.len() <= cap, "{} entries", acc.window.len());
         assert_eq!(acc.window.capacity(), cap, "the window reallocated");
     }
 

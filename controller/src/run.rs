@@ -664,7 +664,7 @@ fn endpoint_message(e: &IpcError) -> String {
     match e {
         IpcError::Domain(d) => d.to_string(),
         // bad input (exit 2) names the option; a failure (exit 1) is not the option's fault
-        IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. } => format!("--prefix: {e}"),
+        e if e.is_refused_prefix() => format!("--prefix: {e}"),
         other => other.to_string(),
     }
 }
@@ -673,9 +673,7 @@ impl RunError {
     /// 2 for bad input (a refused prefix or `--out`, unusable options), 1 for failures.
     pub fn exit_code(&self) -> u8 {
         match self {
-            RunError::Endpoint(
-                IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. } | IpcError::Domain(_),
-            ) => 2,
+            RunError::Endpoint(e) if e.is_refused_prefix() || matches!(e, IpcError::Domain(_)) => 2,
             RunError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
             RunError::Law(_) => 2,
             // a signal while the endpoint was being set up

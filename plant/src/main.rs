@@ -290,9 +290,7 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     // prefix, or same --out) must leave every byte of the live run as it was.
     let mut ep = match PlantEndpoint::new(&ipc) {
         Ok(ep) => ep,
-        Err(e @ (IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. })) => {
-            return Err(Fail::BadInput(format!("--prefix: {e}")))
-        }
+        Err(e) if e.is_refused_prefix() => return Err(Fail::BadInput(format!("--prefix: {e}"))),
         // names --iceoryx2-root or --prefix itself
         Err(e @ IpcError::Domain(_)) => return Err(Fail::BadInput(e.to_string())),
         Err(IpcError::Interrupted) => {

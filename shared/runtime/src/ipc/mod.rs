@@ -415,6 +415,15 @@ pub enum IpcError {
     Interrupted,
 }
 
+impl IpcError {
+    /// A refusal of the prefix as given (another holder of the role, an invalid name, services
+    /// of other settings): bad input, exit 2, named `--prefix`. `Domain` errors are bad input
+    /// too but name their own option.
+    pub fn is_refused_prefix(&self) -> bool {
+        matches!(self, IpcError::RoleTaken { .. } | IpcError::InvalidPrefix(_) | IpcError::Incompatible { .. } | IpcError::Settings { .. })
+    }
+}
+
 impl fmt::Display for IpcError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
