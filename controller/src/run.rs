@@ -220,6 +220,7 @@ struct Session<'a> {
     log_new_run: LogLimiter,
     log_foreign: LogLimiter,
     log_behind: LogLimiter,
+    log_rejected: LogLimiter,
     /// The run-time assurance: certificate margins, estimates, `outside_design`.
     assurance: AssuranceMonitor,
     /// `--on-outside-design safe-state` after an event: safe-state commands from then on.
@@ -283,6 +284,7 @@ impl<'a> Session<'a> {
             log_new_run: LogLimiter::new(1000),
             log_foreign: LogLimiter::new(1000),
             log_behind: LogLimiter::new(1000),
+            log_rejected: LogLimiter::new(1000),
             assurance: AssuranceMonitor::new(config),
             outside_safe: false,
             last_answer_from_law: false,
@@ -392,7 +394,7 @@ impl<'a> Session<'a> {
             let _ = endpoint.publish_torque(&torque);
             return Ok(Handled::Final { aborted: sample.has(state_flags::ABORTED) });
         }
-        if let Err(why) = check_state(&sample, &self.config.safety, self.last_seq, received_ns) {
+        if let Err(why) = check_state(&sample, &self.config.safety, self.config.simulation.period_s, self.last_seq, received_ns) {
             self.faults.rejected_samples.add(why);
             self.event("state_rejected", why.name(), sample.seq, received_ns);
             if why == Rejection::Sequence {
@@ -412,6 +414,21 @@ impl<'a> Session<'a> {
                     }
                 }
                 return Ok(Handled::Continue);
+            }
+            if let Some(n) = self.log_rejected.allow(received_ns) {
+                // the fields the checks of docs/contract.md section 4.5 read, so the rig's
+                // engineer sees which one is wrong
+                eprintln!(
+                    "controller: state {} of plant run {:#x} rejected ({}), answered open loop: plant_time_s {} (seq x T = {}), z {:?}, send_mono_ns {} (arrived {received_ns}){}",
+                    sample.seq,
+                    sample.plant_run_id,
+                    why.name(),
+                    sample.plant_time_s,
+                    sample.seq as f64 * self.config.simulation.period_s,
+                    sample.z,
+                    sample.send_mono_ns,
+                    held_back_note(n)
+                );
             }
             // Not for the solver, but answered, so a lockstep plant is not left waiting; the
             // verdict says the answer is open loop. A few in a row repeat the previous command;

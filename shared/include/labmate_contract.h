@@ -80,8 +80,8 @@ extern "C" {
 typedef struct labmate_state_sample {
     uint64_t seq;              /* sample index k, 0 at the start of a plant run */
     uint64_t plant_run_id;     /* this plant run, never 0 */
-    double plant_time_s;       /* s since the start of the run (k T) */
-    uint64_t send_mono_ns;     /* CLOCK_MONOTONIC at publish, ns */
+    double plant_time_s;       /* s since the start of the run: k T (more than T/2 off: rejected) */
+    uint64_t send_mono_ns;     /* CLOCK_MONOTONIC at publish, ns (never 0, never after arrival) */
     double z[5];               /* x m, y m, phi rad, v m/s, omega rad/s */
     uint32_t flags;            /* LABMATE_STATE_* */
     uint32_t contract_version; /* LABMATE_CONTRACT_VERSION */

@@ -55,6 +55,9 @@ def test_bad_samples_are_rejected_and_counted_by_cause(binaries, procs, tmp_path
             state(2, z=[1000.0] + Z0[1:]),             # out_of_range (|x| > max_position_m)
             state(3, contract_version=2),              # contract
             state(4, flags=flags | (1 << 30)),         # contract (unknown flag)
+            state(5, plant_time_s=0.1),                # out_of_range: the time went back
+            state(6, z=Z0[:2] + [1e18] + Z0[3:]),      # out_of_range: a heading no double resolves
+            state(7, plant_time_s=1e9),                # out_of_range: a time far ahead of seq x T
         ]
         for i, s in enumerate(bad):
             send(link, s)
@@ -65,30 +68,35 @@ def test_bad_samples_are_rejected_and_counted_by_cause(binaries, procs, tmp_path
                 assert a.verdict & Verdict.FALLBACK and not a.flags & TorqueFlags.SAFE_COMMAND
             else:
                 assert a.flags & TorqueFlags.SAFE_COMMAND and not a.verdict & Verdict.FALLBACK
-        stale = state(5)
-        send(link, stale, stamp=False)                  # stale: send_mono_ns 0
-        a = answer(link, stale)
-        assert a is not None and Verdict.cause(a.verdict) == Verdict.BAD_STATE
+        # stale: send_mono_ns 0, and a stamp 10 s after the arrival (no time of this host's clock)
+        for s in (state(8), state(9, send_mono_ns=lr.mono_now_ns() + 10_000_000_000)):
+            send(link, s, stamp=False)
+            a = answer(link, s)
+            assert a is not None and Verdict.cause(a.verdict) == Verdict.BAD_STATE
 
-        good = state(6)
+        good = state(10)
         send(link, good)
         a = answer(link, good)
         assert a is not None and a.verdict == Verdict.ON_TIME
         # not answered at all: a repeat, a step back, a state of another run from this publisher
-        for s in (state(6), state(3), StateSample.make(lr.new_run_id(), 7, 0.7, Z0, flags)):
+        for s in (state(10), state(3), StateSample.make(lr.new_run_id(), 11, 1.1, Z0, flags)):
             send(link, s)
             assert answer(link, s, timeout_s=0.5) is None, f"seq {s.seq} was answered"
-        final = state(7, flags=flags | StateFlags.FINAL)
+        final = state(11, flags=flags | StateFlags.FINAL)
         send(link, final)
         a = answer(link, final)
         assert a is not None and a.flags & TorqueFlags.FINAL
     assert ctl.finish(30) == 0, ctl.describe()
     s = read_json(tmp_path / "ctl" / "summary.json")
     assert s["faults"]["rejected_samples"] == {
-        "nan": 1, "out_of_range": 1, "sequence": 2, "stale": 1, "contract": 2, "foreign_run": 1}
+        "nan": 1, "out_of_range": 4, "sequence": 2, "stale": 2, "contract": 2, "foreign_run": 1}
     assert s["answered"] == 2
-    assert s["open_loop_answers"] == 5
-    assert s["safe_state_commands"] == 3
+    assert s["open_loop_answers"] == 9
+    assert s["safe_state_commands"] == 7
     assert s["duplicate_samples"] == 2
     causes = [e["cause"] for e in s["faults"]["events"] if e["kind"] == "state_rejected"]
-    assert causes == ["nan", "out_of_range", "contract", "contract", "stale", "sequence", "sequence", "foreign_run"]
+    assert causes == ["nan", "out_of_range", "contract", "contract", "out_of_range", "out_of_range",
+                      "out_of_range", "stale", "stale", "sequence", "sequence", "foreign_run"]
+    # the controller names the fields it read (at most once a second: the first rejection)
+    err = ctl.stderr()
+    assert "state 1 of plant run" in err and "rejected (nan)" in err and "plant_time_s" in err, err

@@ -537,7 +537,7 @@ fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_i
         assert!(answer(&mut second, k), "the restarted plant's state {k} (same run id) was not answered");
     }
     // the live plant's seq goes back: not answered, and said
-    second.publish_state(&StateSample::new(run, 1, 0.3, z, state_flags::LOCKSTEP)).unwrap();
+    second.publish_state(&StateSample::new(run, 1, 0.1, z, state_flags::LOCKSTEP)).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     second.publish_state(&StateSample::new(run, 3, 0.3, z, state_flags::LOCKSTEP | state_flags::FINAL)).unwrap();
     let out = ctl.finish();
