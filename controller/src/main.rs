@@ -394,7 +394,7 @@ wrote {}/bench.json and bench.txt", args.out.display());
         }
         Err(e) => {
             eprintln!("controller bench: {e}");
-            ExitCode::from(1)
+            ExitCode::from(e.exit_code())
         }
     }
 }

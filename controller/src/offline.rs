@@ -49,18 +49,22 @@ pub enum OfflineError {
     Io { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Figure(#[from] report::PlotError),
-    /// `--out` is claimed by a live process, or a file in it is not a regular file.
+    /// A file in `--out` is not a regular file (or `--out` is claimed by a live process).
     #[error(transparent)]
     Output(#[from] runtime::files::OutputError),
+    /// `--out` or a case folder in it could not be claimed (in use, a link, not a directory,
+    /// not writable): bad input.
+    #[error(transparent)]
+    OutDir(runtime::files::OutputError),
 }
 
 impl OfflineError {
-    /// 2 for an `--out` in use by a live process or holding something other than a file
-    /// where a record goes (bad input), 1 for every other failure.
+    /// 2 for an `--out` that cannot be claimed or holds something other than a file where a
+    /// record goes (bad input), 1 for every other failure.
     pub fn exit_code(&self) -> u8 {
         use runtime::files::OutputError;
         match self {
-            OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
+            OfflineError::OutDir(_) | OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
             _ => 1,
         }
     }
@@ -222,7 +226,7 @@ struct OfflineSummary<'a> {
 /// The summary is rewritten after each case, so an interrupted run leaves a valid file.
 pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, OfflineError> {
     // as every run's --out: not the folder of a live plant, controller or other offline run
-    let _claim = runtime::files::OutDir::claim("--out", &run.out, "offline")?;
+    let _claim = runtime::files::OutDir::claim("--out", &run.out, "offline").map_err(OfflineError::OutDir)?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
     for (i, case) in run.cases.iter().enumerate() {
@@ -234,7 +238,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
                 return Err(runtime::files::OutputError::NotRegular { path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
             }
         }
-        let _case_claim = runtime::files::OutDir::claim("--out", &dir, "offline")?;
+        let _case_claim = runtime::files::OutDir::claim("--out", &dir, "offline").map_err(OfflineError::OutDir)?;
         let csv_path = dir.join("trajectory.csv");
         let file = runtime::files::create_regular(&csv_path)?;
         let mut csv = BufWriter::new(file);

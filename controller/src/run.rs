@@ -656,7 +656,10 @@ pub enum RunError {
     /// Creating the endpoint failed (a refused role or prefix is bad input).
     #[error("{}", endpoint_message(.0))]
     Endpoint(IpcError),
-    /// The output directory or a file in it could not be used.
+    /// `--out` (or `--out-root`) could not be claimed as the run's folder: bad input.
+    #[error(transparent)]
+    OutDir(OutputError),
+    /// A file in the claimed folder could not be created.
     #[error(transparent)]
     Output(#[from] OutputError),
     /// A row of trajectory.csv could not be written (the file keeps its whole rows).
@@ -691,7 +694,7 @@ impl RunError {
     pub fn exit_code(&self) -> u8 {
         match self {
             RunError::Endpoint(e) if e.is_refused_prefix() || matches!(e, IpcError::Domain(_)) => 2,
-            RunError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
+            RunError::OutDir(_) | RunError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
             RunError::Law(_) => 2,
             // a signal while the endpoint was being set up
             RunError::Endpoint(IpcError::Interrupted) => signals::exit_code(),
@@ -756,7 +759,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
     // The role first, then the output directory, then its files: a refused second controller
     // (same prefix, or same --out) leaves every byte of the live run as it was.
     let mut endpoint = ControllerEndpoint::new(&ipc).map_err(RunError::Endpoint)?;
-    let out = opts.runs.claim(&opts.out, "controller")?;
+    let out = opts.runs.claim(&opts.out, "controller").map_err(RunError::OutDir)?;
     eprintln!("controller: writing to {}", out.path().display());
     let mut session = Session::new(config, opts, rt, out, law, seeded)?;
     // endpoint up, outputs claimed: systemd may start what is ordered after this unit

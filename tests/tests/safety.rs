@@ -6,7 +6,7 @@
 //! lockstep runs at `--time-scale 10`, so a lockstep plant in its safe state runs on 10 ms
 //! wall-clock periods.
 
-use std::os::unix::fs::PermissionsExt;
+use std::os::unix::fs::{FileTypeExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -391,6 +391,43 @@ fn devices_fifos_and_huge_files_are_refused_promptly_naming_the_option() {
     let out = p.finish();
     assert_eq!(out.status.code(), Some(143), "{}", stderr(&out));
     assert!(t0.elapsed() < PROMPTLY);
+}
+
+/// An `--out` that cannot be a folder (a regular file, a FIFO, a path under a file) is bad
+/// input for every command that writes one: exit 2 naming `--out`, promptly, and what is at
+/// the path is left exactly as it was.
+#[test]
+fn an_out_that_cannot_be_a_folder_is_bad_input_for_every_command_and_is_left_alone() {
+    let dir = TempDir::new("outfile");
+    let file = write(&dir, "a-file", "not a folder: kept byte for byte\n");
+    let fifo = dir.join("a-fifo");
+    testkit::mkfifo(&fifo);
+    let under = file.join("below");
+    // (the recorder's --out is a file, with its own tests in recording.rs)
+    let commands: [(&str, &[&str]); 6] = [
+        ("controller", &["offline", "--duration", "1"]),
+        ("controller", &["run", "--plant-timeout-s", "1"]),
+        ("controller", &["campaign", "--runs", "2"]),
+        ("controller", &["bench", "--states", "2", "--skip-round-trip"]),
+        ("plant", &["--controller-timeout-s", "1"]),
+        ("rehearse", &["--duration", "1"]),
+    ];
+    for out in [&file, &fifo, &under] {
+        for (bin, args) in commands {
+            let mut c = command(bin);
+            c.args(args);
+            if bin != "controller" || args[0] == "run" {
+                c.arg("--prefix").arg(unique_prefix("ouf"));
+            }
+            c.arg("--out").arg(out);
+            let t0 = Instant::now();
+            let o = run(bin, c);
+            expect_exit(&format!("{bin} {args:?} --out {}", out.display()), &o, 2, &["--out"]);
+            assert!(t0.elapsed() < PROMPTLY, "{bin} {args:?}: {:?}", t0.elapsed());
+        }
+    }
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "not a folder: kept byte for byte\n");
+    assert!(std::fs::symlink_metadata(&fifo).unwrap().file_type().is_fifo());
 }
 
 /// A full disk: each record keeps only whole rows, the first failed write is named (file and

@@ -37,9 +37,12 @@ use controller::deadline::DeadlineMonitor;
 mod transport;
 pub use transport::{echo_peer, uds_echo_peer};
 
-/// Why a benchmark stopped (exit 1).
+/// Why a benchmark stopped (exit 1; an unusable `--out`, 2).
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
+    /// `--out` could not be made a folder.
+    #[error("--out {}: {source}", path.display())]
+    OutDir { path: std::path::PathBuf, source: std::io::Error },
     #[error("iceoryx2: {0}")]
     Ipc(#[from] runtime::ipc::IpcError),
     /// A file, a socket or a process start: what, and why.
@@ -53,6 +56,14 @@ pub enum BenchError {
 }
 
 impl BenchError {
+    /// 2 for bad input (an unusable `--out`), 1 for failures.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            BenchError::OutDir { .. } => 2,
+            _ => 1,
+        }
+    }
+
     fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
         let what = what.into();
         move |source| BenchError::Io { what, source }
@@ -591,7 +602,7 @@ fn measure_allocations(
 /// Every measurement of `controller bench`, in order. One piece: the phases share the
 /// closed-loop states and each is a few lines calling its own function.
 pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, BenchError> {
-    std::fs::create_dir_all(&opts.out).map_err(BenchError::io(format!("--out {}", opts.out.display())))?;
+    std::fs::create_dir_all(&opts.out).map_err(|source| BenchError::OutDir { path: opts.out.clone(), source })?;
     let say = |line: std::fmt::Arguments| {
         if opts.display != report::progress::Display::Quiet {
             eprintln!("bench: {line}");

@@ -39,6 +39,9 @@ pub enum CampaignError {
     /// Bad input, naming the option (exit 2).
     #[error("{option}: {message}")]
     BadInput { option: String, message: String },
+    /// `--out` could not be claimed as the campaign's folder: bad input (exit 2).
+    #[error(transparent)]
+    OutDir(runtime::files::OutputError),
     /// The output could not be written (exit 1).
     #[error(transparent)]
     Output(#[from] runtime::files::OutputError),
@@ -57,7 +60,7 @@ impl CampaignError {
 
     pub fn exit_code(&self) -> u8 {
         match self {
-            CampaignError::BadInput { .. } => 2,
+            CampaignError::BadInput { .. } | CampaignError::OutDir(_) => 2,
             _ => 1,
         }
     }
@@ -210,7 +213,7 @@ impl Rows {
 /// Runs the campaign and writes `campaign.csv`, `solver_times.csv`, `campaign.json`, the
 /// worst runs' trajectories and the figures to `plan.out`.
 pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
-    let out = runtime::files::OutDir::claim("--out", &plan.out, "campaign")?;
+    let out = runtime::files::OutDir::claim("--out", &plan.out, "campaign").map_err(CampaignError::OutDir)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(plan.threads)
         .build()
