@@ -177,6 +177,11 @@ fn run(cli: &Cli) -> Result<End, Fail> {
         .and_then(|c| c.with_root_from(cli.iceoryx2_root.as_deref(), &config.clone().unwrap_or_default()))
         .map_err(|e| Fail::BadInput(format!("--prefix/--iceoryx2-root: {e}")))?;
     let meta = metadata(cli, config.as_ref())?;
+    if let Some(ready) = cli.ready_file.as_deref().filter(|r| std::fs::symlink_metadata(r).is_ok()) {
+        // its appearing is the signal: one there already would say "ready" too early, and
+        // it would be truncated (whatever it is)
+        return Err(Fail::BadInput(format!("--ready-file {}: exists already; its creation is the signal that the recorder is ready (remove it, or choose another path)", ready.display())));
+    }
     signals::install();
     if !(1..=1000).contains(&cli.poll_ms) {
         return Err(Fail::BadInput(format!("--poll-ms: {} must be in [1, 1000]", cli.poll_ms)));
@@ -203,13 +208,13 @@ fn run(cli: &Cli) -> Result<End, Fail> {
     // once subscribed and the writer runs: a launcher that waits for it starts the loop on a
     // recorder that has finished starting
     if let Some(ready) = &cli.ready_file {
-        // never through a link, and never waiting: a FIFO nobody reads is refused (ENXIO)
+        // a new file only (O_EXCL: never through a link, never one that appeared since the
+        // start, never waiting on a FIFO)
         use std::io::Write as _;
         use std::os::unix::fs::OpenOptionsExt as _;
         std::fs::File::options()
             .write(true)
-            .create(true)
-            .truncate(true)
+            .create_new(true)
             .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_NOCTTY)
             .open(ready)
             .and_then(|mut f| f.write_all(b"ready\n"))

@@ -85,7 +85,8 @@ fn rehearse_cmd(out: &Path, prefix: &str, extra: &[&str]) -> Command {
 
 /// The recorder on `prefix`, started and subscribed (its ready file exists).
 fn start_recorder(dir: &Path, prefix: &str, args: &[&str]) -> Proc {
-    let ready = dir.join(format!("{prefix}.ready"));
+    // one per recorder: the file's creation is the signal (several recorders share a prefix)
+    let ready = dir.join(format!("{}.ready", unique_prefix(prefix)));
     let mut c = command("recorder");
     c.args(["--prefix", prefix, "--ready-file"]).arg(&ready).args(args);
     let mut p = Proc::spawn("recorder", c);
@@ -432,6 +433,8 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
         (&["--out", dangling.to_str().unwrap()], 2, "symbolic link"),
         (&["--out", fifo.to_str().unwrap()], 2, "FIFO"),
         (&["--echo", "--ready-file", ready_fifo.to_str().unwrap()], 2, "--ready-file"),
+        // an existing file would say "ready" before the recorder is, and would be truncated
+        (&["--echo", "--ready-file", exists.to_str().unwrap()], 2, "--ready-file"),
         (&["--echo", "--meta", "novalue"], 2, "--meta"),
         (&["--echo", "--meta", "host=x"], 2, "--meta"),
         (&["--echo", "--duration-s", "0"], 2, "--duration-s"),
