@@ -357,6 +357,12 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             if now >= deadline {
                 return Ok(false);
             }
+            // a signal during a poll ends it (EINTR); one that lands between the caller's
+            // look at the stop flag and the poll is no EINTR, so it is seen here, at the end
+            // of the slice at the latest
+            if crate::signals::stop_requested() {
+                return Err(IpcError::Interrupted);
+            }
             let slice = (deadline - now).min(PRESENCE_SLICE.as_nanos() as u64);
             if let Poll::Interrupted = self.poll_listener(slice)? {
                 return Err(IpcError::Interrupted);
