@@ -424,7 +424,7 @@ impl<'a> Session<'a> {
                     sample.plant_run_id,
                     why.name(),
                     sample.plant_time_s,
-                    sample.seq as f64 * self.config.simulation.period_s,
+                    shared::contract::plant_time_of(sample.seq, self.config.simulation.period_s),
                     sample.z,
                     sample.send_mono_ns,
                     held_back_note(n)

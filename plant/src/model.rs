@@ -95,7 +95,7 @@ impl Plant {
     /// Plant time of sample `seq`, seconds.
     #[inline]
     pub fn time_of(&self, seq: u64) -> f64 {
-        seq as f64 * self.period_s
+        shared::contract::plant_time_of(seq, self.period_s)
     }
 
     /// Sets the input applied (held constant) over the next period.

@@ -4,7 +4,7 @@
 use serde::Serialize;
 
 use crate::config::SafetyConfig;
-use crate::contract::{StateSample, TorqueSample};
+use crate::contract::{plant_time_of, StateSample, TorqueSample};
 
 /// Why a sample was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,7 +79,7 @@ pub const PLANT_TIME_TOLERANCE_PERIODS: f64 = 0.5;
 
 /// Whether `plant_time_s` is within [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
 pub fn plant_time_matches_seq(s: &StateSample, period_s: f64) -> bool {
-    (s.plant_time_s - s.seq as f64 * period_s).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
+    (s.plant_time_s - plant_time_of(s.seq, period_s)).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
 }
 
 /// Checks a state sample. `period_s` is the sample period T, `last_seq` the last accepted

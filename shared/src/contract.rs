@@ -560,6 +560,13 @@ pub fn iceoryx2_prefix(prefix: &str) -> String {
     format!("lm{}_{prefix}_", prefix.len())
 }
 
+/// The contract's `plant_time_s` of sample `seq` for the period T: `seq * T` (section 3.1), the
+/// time the plant stamps and the controller's check expects.
+#[inline]
+pub fn plant_time_of(seq: u64, period_s: f64) -> f64 {
+    seq as f64 * period_s
+}
+
 /// `CLOCK_MONOTONIC` now, in nanoseconds. Comparable across processes on the same host
 /// (unlike `std::time::Instant`, whose origin is not exposed).
 #[inline]
