@@ -492,6 +492,18 @@ fn rt_plant_of_the_configuration_is_checked_and_applied() {
     assert_eq!(read_json(&dir.join("q/summary.json"))["rt"]["pinned_cpu"], 0);
 }
 
+/// Waits for the controller's answer to plant run `run` (to its state `seq`, or to any of its
+/// states), passing over other answers; false when no torque comes within 30 s.
+fn wait_answer(ep: &mut PlantEndpoint, run: u64, seq: Option<u64>) -> bool {
+    loop {
+        match ep.wait_torque(Duration::from_secs(30)).unwrap() {
+            runtime::ipc::WaitResult::Received(t) if t.plant_run_id == run && seq.is_none_or(|k| t.answers_seq == k) => return true,
+            runtime::ipc::WaitResult::Received(_) => continue,
+            _ => return false,
+        }
+    }
+}
+
 /// A flood of in-layout states with random run ids from the plant's publisher is not this
 /// loop's plant: rejected (foreign_run), neither solved nor answered, no reconnect, and the log
 /// stays small. (At 202efe5: 629,110 "reconnects" and 39 MB of stderr in 20 s.)
@@ -508,14 +520,7 @@ fn a_flood_of_foreign_plant_runs_is_ignored_and_the_log_stays_small() {
     let z = [4.0, 2.0, -1.047, 0.0, 0.0];
     ep.publish_state(&StateSample::new(run_a, 0, 0.0, z, state_flags::LOCKSTEP)).unwrap();
     // its answer first: the newest pending sample wins, and run A must be the one connected
-    let answered = loop {
-        match ep.wait_torque(Duration::from_secs(30)).unwrap() {
-            runtime::ipc::WaitResult::Received(t) if t.plant_run_id == run_a => break true,
-            runtime::ipc::WaitResult::Received(_) => continue,
-            _ => break false,
-        }
-    };
-    assert!(answered, "the controller never answered run A");
+    assert!(wait_answer(&mut ep, run_a, None), "the controller never answered run A");
     let t0 = Instant::now();
     let mut sent = 0u64;
     while t0.elapsed() < Duration::from_secs(2) {
@@ -550,15 +555,7 @@ fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_i
     let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("c"), &["--state-timeout-s", "30"]));
     let run = new_run_id();
     let z = [4.0, 2.0, -1.047, 0.0, 0.0];
-    let answer = |ep: &mut PlantEndpoint, seq: u64| -> bool {
-        loop {
-            match ep.wait_torque(Duration::from_secs(30)).unwrap() {
-                runtime::ipc::WaitResult::Received(t) if t.plant_run_id == run && t.answers_seq == seq => return true,
-                runtime::ipc::WaitResult::Received(_) => continue,
-                _ => return false,
-            }
-        }
-    };
+    let answer = |ep: &mut PlantEndpoint, seq: u64| wait_answer(ep, run, Some(seq));
     {
         let mut first = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
         assert!(first.wait_for_controller(Duration::from_secs(60)).unwrap(), "controller never appeared");
