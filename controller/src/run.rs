@@ -759,6 +759,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
     // The role first, then the output directory, then its files: a refused second controller
     // (same prefix, or same --out) leaves every byte of the live run as it was.
     let mut endpoint = ControllerEndpoint::new(&ipc).map_err(RunError::Endpoint)?;
+    // every wait below leads out of the loop on Interrupted, so a SIGTERM that lands just
+    // before a wait for a state ends it too (not up to --state-timeout later)
+    endpoint.end_waits_on_stop(true);
     let out = opts.runs.claim(&opts.out, "controller").map_err(RunError::OutDir)?;
     eprintln!("controller: writing to {}", out.path().display());
     let mut session = Session::new(config, opts, rt, out, law, seeded)?;

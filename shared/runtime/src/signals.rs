@@ -1,14 +1,35 @@
 //! SIGINT / SIGTERM to a stop flag, so loops end cleanly with their outputs written.
 //!
-//! The handler only stores to an atomic (async-signal-safe). It is installed without
-//! SA_RESTART, so a blocking wait (ppoll in the IPC layer) returns EINTR and the loop sees the
-//! flag at once. A second signal while stopping restores the default action, so a stuck
-//! process can still be interrupted.
+//! The handler stores to an atomic and writes to an eventfd (both async-signal-safe). It is
+//! installed without SA_RESTART, so a blocking wait (ppoll in the IPC layer) returns EINTR and
+//! the loop sees the flag at once. A signal that lands between a loop's look at the flag and
+//! its poll is no EINTR; the eventfd covers that window: it stays readable once a stop was
+//! requested, and a wait that polls it too ([`stop_fd`], the endpoints'
+//! `end_waits_on_stop`) returns at once. A second signal while stopping restores the default
+//! action, so a stuck process can still be interrupted.
 
+use std::os::fd::RawFd;
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
 static STOP: AtomicBool = AtomicBool::new(false);
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
+/// The eventfd made readable by a stop request (-1 until [`install`]).
+static STOP_FD: AtomicI32 = AtomicI32::new(-1);
+
+/// Makes [`STOP_FD`] readable (async-signal-safe: one `write`; errno is kept).
+fn ring_stop_fd() {
+    let fd = STOP_FD.load(Ordering::SeqCst);
+    if fd >= 0 {
+        let one: u64 = 1;
+        // SAFETY: write(2) on an eventfd with an 8-byte buffer; errno saved and restored, as a
+        // handler must not change it under the interrupted code.
+        unsafe {
+            let errno = *libc::__errno_location();
+            let _ = libc::write(fd, (&one as *const u64).cast(), 8);
+            *libc::__errno_location() = errno;
+        }
+    }
+}
 
 extern "C" fn on_signal(sig: libc::c_int) {
     if STOP.swap(true, Ordering::SeqCst) {
@@ -19,10 +40,22 @@ extern "C" fn on_signal(sig: libc::c_int) {
         }
     }
     SIGNAL.store(sig, Ordering::SeqCst);
+    ring_stop_fd();
 }
 
-/// Installs the handler for SIGINT and SIGTERM (idempotent).
+/// Installs the handler for SIGINT and SIGTERM (idempotent), and creates the stop eventfd.
 pub fn install() {
+    if STOP_FD.load(Ordering::SeqCst) < 0 {
+        // SAFETY: eventfd(2) with valid flags; a failure leaves -1 (waits then rely on EINTR).
+        let fd = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
+        if fd >= 0 && STOP_FD.compare_exchange(-1, fd, Ordering::SeqCst, Ordering::SeqCst).is_err() {
+            // SAFETY: our own descriptor, never published.
+            unsafe { libc::close(fd) };
+        }
+        if stop_requested() {
+            ring_stop_fd();
+        }
+    }
     for sig in [libc::SIGINT, libc::SIGTERM] {
         // SAFETY: a zeroed sigaction with a valid handler and an empty mask is well formed.
         unsafe {
@@ -57,4 +90,13 @@ pub fn exit_code() -> u8 {
 /// Requests a stop from inside the process (e.g. a fatal condition in another thread).
 pub fn request_stop() {
     STOP.store(true, Ordering::SeqCst);
+    ring_stop_fd();
+}
+
+/// A descriptor that is readable once a stop was requested (by a signal or
+/// [`request_stop`]), and stays so; `None` before [`install`]. Poll it beside a wait's own
+/// descriptor, so that a request made just before the poll began ends the poll too.
+pub fn stop_fd() -> Option<RawFd> {
+    let fd = STOP_FD.load(Ordering::SeqCst);
+    (fd >= 0).then_some(fd)
 }

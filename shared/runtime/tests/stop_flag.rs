@@ -1,10 +1,11 @@
 //! A stop request that is no EINTR (the signal landed between the caller's look at the stop
-//! flag and the poll) still ends a wait for the peer within one presence slice. Its own test
-//! binary: the stop flag is process-wide.
+//! flag and the poll) still ends a wait: a wait for the peer within one presence slice, and a
+//! wait for a state at once on an endpoint with `end_waits_on_stop`. Its own test binary: the
+//! stop flag is process-wide (both tests set it; neither needs it clear).
 
 use std::time::{Duration, Instant};
 
-use runtime::ipc::{ControllerEndpoint, IpcError, ScratchDomain};
+use runtime::ipc::{ControllerEndpoint, IpcError, ScratchDomain, WaitResult};
 use runtime::signals;
 
 #[test]
@@ -18,4 +19,31 @@ fn a_stop_requested_before_the_poll_ends_the_wait_for_a_plant() {
     let r = ctl.wait_for_plant(Duration::from_secs(30));
     assert!(matches!(r, Err(IpcError::Interrupted)), "{r:?}");
     assert!(t0.elapsed() < Duration::from_secs(5), "the wait took {:?}", t0.elapsed());
+}
+
+#[test]
+fn a_stop_requested_before_the_poll_ends_the_wait_for_a_state_when_asked_to() {
+    let prefix = testkit::unique_prefix("stopstate");
+    let domain = ScratchDomain::new(&prefix);
+    let mut ctl = ControllerEndpoint::new(&domain.0).unwrap();
+    signals::install();
+    let fd = signals::stop_fd().expect("install creates the stop descriptor");
+    // off (the default): the stop request does not end a wait for a state, whose timeout is
+    // what ends it (short here)
+    signals::request_stop();
+    let t0 = Instant::now();
+    let r = ctl.wait_state(Duration::from_millis(300)).unwrap();
+    assert!(!matches!(r, WaitResult::Interrupted), "{r:?}");
+    assert!(t0.elapsed() >= Duration::from_millis(300), "ended after {:?}", t0.elapsed());
+    // on: the request made before the wait ends it at once, and again for the next wait (a
+    // level); the descriptor stays readable
+    ctl.end_waits_on_stop(true);
+    for _ in 0..2 {
+        let t0 = Instant::now();
+        let r = ctl.wait_state(Duration::from_secs(30)).unwrap();
+        assert!(matches!(r, WaitResult::Interrupted), "{r:?}");
+        assert!(t0.elapsed() < Duration::from_secs(5), "the wait took {:?}", t0.elapsed());
+    }
+    let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    assert_eq!(unsafe { libc::poll(&mut pfd, 1, 0) }, 1, "the stop descriptor is readable");
 }

@@ -34,6 +34,16 @@ macro_rules! endpoint_common {
         pub fn node(&self) -> &Node<ipc::Service> {
             &self.link.node
         }
+
+        /// With `true`, a stop request (SIGINT or SIGTERM once [`crate::signals::install`]
+        /// ran, or [`crate::signals::request_stop`]) ends this endpoint's blocking waits at
+        /// once with `Interrupted`, also one requested just before a wait began, which EINTR
+        /// alone misses. A level, not an edge: every later wait returns at once too, so use
+        /// it where `Interrupted` leads out of the loop, and turn it off for a wait that must
+        /// still run after the stop (an answer to a final sample). Off by default.
+        pub fn end_waits_on_stop(&mut self, on: bool) {
+            self.link.stop_wakes = on;
+        }
     };
 }
 

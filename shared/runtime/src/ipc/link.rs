@@ -77,6 +77,9 @@ pub(super) struct Link<Out: Payload, In: Payload> {
     /// or a spin hit), so a datagram may still wait in the listener's socket: the next
     /// blocking wait drains before it polls, instead of being woken by it.
     undrained: bool,
+    /// Blocking waits poll the stop eventfd too (`signals::stop_fd`): a stop requested before
+    /// the poll began ends it as well, where EINTR covers only a signal during the poll.
+    pub(super) stop_wakes: bool,
 }
 
 /// Runs iceoryx2's dead-node cleanup for the endpoint on a helper thread, so that a wait
@@ -155,6 +158,7 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             stats: LinkStats::default(),
             last_origin: 0,
             undrained: true,
+            stop_wakes: false,
         })
     }
 
@@ -219,18 +223,21 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
     pub(super) fn poll_listener(&mut self, timeout_ns: u64) -> Result<Poll, IpcError> {
         // SAFETY: the descriptor is owned by the listener, which outlives this call.
         let fd = unsafe { self.listener.file_descriptor().native_handle() };
-        let mut pfd = libc::pollfd {
-            fd,
-            events: libc::POLLIN,
-            revents: 0,
-        };
+        let stop_fd = if self.stop_wakes { crate::signals::stop_fd() } else { None };
+        let mut pfds = [
+            libc::pollfd { fd, events: libc::POLLIN, revents: 0 },
+            libc::pollfd { fd: stop_fd.unwrap_or(-1), events: libc::POLLIN, revents: 0 },
+        ];
+        let n = if stop_fd.is_some() { 2 } else { 1 };
         let ts = libc::timespec {
             tv_sec: (timeout_ns / 1_000_000_000).min(i64::MAX as u64) as libc::time_t,
             tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
         };
-        // SAFETY: one valid pollfd, valid timespec, no signal mask change.
-        let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
-        if rc > 0 {
+        // SAFETY: `n` valid pollfds, valid timespec, no signal mask change.
+        let rc = unsafe { libc::ppoll(pfds.as_mut_ptr(), n, &ts, core::ptr::null()) };
+        if rc > 0 && pfds[1].revents != 0 {
+            Ok(Poll::Interrupted)
+        } else if rc > 0 {
             self.stats.wakeups += 1;
             Ok(Poll::Ready)
         } else if rc == 0 {

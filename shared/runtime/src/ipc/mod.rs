@@ -78,7 +78,10 @@
 //!   `Node::wait` or a WaitSet, so iceoryx2 installs no signal handler (checked: SIGINT/SIGTERM
 //!   handlers installed before endpoint creation stay in place). The binaries own SIGINT and
 //!   SIGTERM; a signal delivered during a wait ends it with [`WaitResult::Interrupted`]
-//!   (`ppoll` returns EINTR even with `SA_RESTART`), so check your stop flag then.
+//!   (`ppoll` returns EINTR even with `SA_RESTART`), so check your stop flag then. A signal
+//!   that lands between that check and the poll is no EINTR: an endpoint with
+//!   `end_waits_on_stop(true)` polls [`crate::signals::stop_fd`] too, so its waits end at once
+//!   on any stop requested before or during them.
 //! * iceoryx2 0.10 keeps one 16-byte file per prefix in `/dev/shm` after all processes ended
 //!   (its "global management" segment). Reusing a prefix reuses it; one-off prefixes can remove
 //!   it with [`IpcConfig::remove_leftovers`].
