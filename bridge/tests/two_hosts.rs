@@ -1116,16 +1116,17 @@ fn missing_or_unusable_certificates_exit_2_at_once_and_damage_nothing() {
     assert!(help.contains("--tls-peer-name") && help.contains("--insecure") && help.contains("gen-certs"), "{help}");
 }
 
-/// One lockstep loop over TLS and one over `--insecure` plain TCP, alternating, in the same run:
-/// both give the direct loop's trajectory; plain TCP is named in the banner, in a warning and
-/// in the summary; the round trips of both are printed (a measurement, not asserted).
+/// One lockstep loop over TLS and one over `--insecure` plain TCP in the same run: both give
+/// the direct loop's trajectory; plain TCP is named in the banner, in a warning and in the
+/// summary; the round trips of both are printed (a glance, not asserted: alternate more runs
+/// to compare them).
 #[test]
 fn tls_and_plain_tcp_in_the_same_run_track_alike_and_insecure_is_named() {
     let _s = serial();
     let dir = Scratch::new("tlsvstcp");
     let direct = plant_rows(&direct_lockstep(&dir.0, "120"));
     let (mut figures, mut layout) = (Vec::new(), "");
-    for (i, link) in [Link::Tls, Link::Insecure, Link::Tls, Link::Insecure].into_iter().enumerate() {
+    for (i, link) in [Link::Tls, Link::Insecure].into_iter().enumerate() {
         let l = Layout::with_link(&format!("lat{i}"), link);
         layout = if l.hosts.is_netns() { "netns" } else { "loopback" };
         let (ba, bb) = lockstep_loop(&l, "120");

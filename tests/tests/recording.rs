@@ -117,17 +117,20 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     // clarabel (about 90 ms a step here), not the IPM: the recorder must then be held off for
     // four steps, about 0.4 s, before its 4-sample buffer overflows. With the IPM's 1 ms steps
     // a recorder descheduled for 4-5 ms on a loaded machine lost a state now and then (a
-    // lockstep loop does not wait for observers), and 201/201 was luck.
+    // lockstep loop does not wait for observers), and every sample recorded was luck. Five
+    // seconds of plant time (50 periods and the final sample) cover the transient's largest
+    // torques at a quarter of the default run's clarabel time (three runs of it here).
+    const STEPS: usize = 50;
     let out = run("rehearse", {
         let mut c = command("rehearse");
-        c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
+        c.args(["--no-plots", "--solver", "clarabel", "--duration", "5", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
         c
     });
     expect_success("rehearse --record", &out);
     let summary = read_json(&dir.join("run/summary.json"));
     assert_eq!(summary["recording"]["exit"], 0, "{}", summary["recording"]);
 
-    // the independent reader: 201 of each, the JSON bit-equal to the payload bytes
+    // the independent reader: STEPS + 1 of each, the JSON bit-equal to the payload bytes
     let rec = read_back(&file);
     assert_eq!(rec["error"], Value::Null, "a finished file reads to its end");
     let (state_topic, torque_topic) = (format!("{prefix}/labmate/state"), format!("{prefix}/labmate/torque"));
@@ -137,7 +140,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
         assert_json_equals_raw(&rec, t);
     }
     let (states, torques) = (messages(&rec, &state_topic), messages(&rec, &torque_topic));
-    assert_eq!((states.len(), torques.len()), (201, 201));
+    assert_eq!((states.len(), torques.len()), (STEPS + 1, STEPS + 1));
     let meta = &rec["metadata"]["labmate.recording"];
     for key in ["config_toml", "git_commit", "host", "kernel", "command_line", "controller_command_line", "plant_command_line", "recorder_version"] {
         assert!(meta[key].as_str().is_some_and(|v| !v.is_empty()), "metadata {key} missing: {meta}");
@@ -147,7 +150,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     // values: plant.csv and trajectory.csv write z and u in shortest round-trip form (bit-exact)
     let plant = Csv::read(&dir.join("run/plant/plant.csv"));
     let traj = Csv::read(&dir.join("run/controller/trajectory.csv"));
-    assert_eq!(plant.rows.len(), 201);
+    assert_eq!(plant.rows.len(), STEPS + 1);
     let col = |c: &Csv, name: &str| c.col(name);
     for (k, (s, row)) in states.iter().zip(&plant.rows).enumerate() {
         let f = &s["fields"];
@@ -164,7 +167,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
         assert_eq!(f["answers_seq"], k as u64);
         let u: Vec<f64> = (0..2).map(|i| f64::from_bits(f64_bits(&f["u"][i]))).collect();
         let applied: Vec<f64> = ["u1", "u2"].iter().map(|n| plant.rows[k][col(&plant, n)].parse().unwrap()).collect();
-        if k < 200 {
+        if k < STEPS {
             assert_eq!(u.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), applied.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "torque {k} vs plant.csv");
             for (i, n) in ["u1", "u2"].iter().enumerate() {
                 let cell: f64 = traj.rows[k][col(&traj, n)].parse().unwrap();
@@ -180,7 +183,7 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     let config = config.to_str().unwrap();
     let (o, r) = replay(&file, &["--config", config, "--solver", "clarabel"], &dir.join("same.json"));
     expect_success("replay (same solver)", &o);
-    assert_eq!((r["compared"].as_u64(), r["differing"].as_u64(), r["max_abs_du"].as_f64()), (Some(200), Some(0), Some(0.0)), "{r}");
+    assert_eq!((r["compared"].as_u64(), r["differing"].as_u64(), r["max_abs_du"].as_f64()), (Some(STEPS as u64), Some(0), Some(0.0)), "{r}");
     assert_eq!(r["schema_version"], 2, "{r}");
     assert_eq!(r["first_difference"], Value::Null);
 
