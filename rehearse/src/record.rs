@@ -68,11 +68,17 @@ impl Recorder {
         Ok(Recorder { proc, file: spec.file.to_path_buf() })
     }
 
-    /// After the loop: waits for the recorder to end (SIGTERM after [`END_TIMEOUT`]); returns
-    /// the summary's `recording` object.
+    /// After the loop: waits for the recorder to end (SIGTERM after [`END_TIMEOUT`], or at
+    /// once when the rehearsal was stopped); returns the summary's `recording` object.
     pub fn finish(mut self) -> Value {
         let started = Instant::now();
-        let mut termed = false;
+        // A stopped rehearsal's run ended ABORTED, so the recorder's --exit-after-final never
+        // comes: end it now. Every sample is published by now (the loop's processes are gone)
+        // and a SIGTERM'd recorder keeps every sample published before the signal.
+        let mut termed = runtime::signals::stop_requested();
+        if termed {
+            signal(&self.proc, libc::SIGTERM);
+        }
         loop {
             if let Ok(Some(s)) = self.proc.child.try_wait() {
                 self.proc.status = Some(s);

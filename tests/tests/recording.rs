@@ -221,6 +221,44 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     assert_eq!((std::fs::read(&file).unwrap(), std::fs::read(config).unwrap()), before, "the recording and the configuration are untouched");
 }
 
+/// Ctrl-C to `rehearse --record`: the run ends ABORTED, so the recorder's `--exit-after-final`
+/// never comes; the launcher stops it at once (it used to wait 5 s first), and the file holds
+/// every state the plant published, the aborted final one too, and reads to its end.
+#[test]
+fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_kept() {
+    use shared::contract::state_flags::{ABORTED, FINAL};
+    let dir = TempDir::new("recint");
+    let prefix = unique_prefix("recint");
+    let file = dir.join("loop.mcap");
+    let mut c = command("rehearse");
+    // clarabel, 200 steps of about 90 ms: far longer than the test waits
+    c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
+    let p = Proc::spawn("rehearse --record", c);
+    let csv = dir.join("run/controller/trajectory.csv");
+    let start = Instant::now();
+    while std::fs::read_to_string(&csv).map_or(0, |t| t.lines().count()) < 4 {
+        assert!(start.elapsed() < Duration::from_secs(120), "the loop never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    p.signal(libc::SIGINT);
+    let signalled = Instant::now();
+    let out = p.finish();
+    let took = signalled.elapsed();
+    assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+    // the stop takes a fraction of a second; 4 s is generous and still below the 5 s the
+    // launcher gives a recorder that is ending on its own
+    assert!(took < Duration::from_secs(4), "rehearse took {took:?} to stop");
+    let summary = read_json(&dir.join("run/summary.json"));
+    assert_eq!((summary["recording"]["exit"].as_u64(), summary["recording"]["stopped_by_sigterm"].as_bool()), (Some(143), Some(true)), "{}", summary["recording"]);
+    let rec = read_back(&file);
+    assert_eq!(rec["error"], Value::Null, "the stopped recorder finished its file");
+    let states = messages(&rec, &format!("{prefix}/labmate/state"));
+    let plant = Csv::read(&dir.join("run/plant/plant.csv"));
+    assert_eq!(states.len(), plant.rows.len(), "every state the plant logged is recorded");
+    let flags = states.last().unwrap()["fields"]["flags"].as_u64().unwrap() as u32;
+    assert_eq!(flags & (FINAL | ABORTED), FINAL | ABORTED, "the last recorded state is the aborted final one: flags {flags:#x}");
+}
+
 /// Writes an MCAP file with the Python writer: a channel with `schema` and metadata.
 fn foreign_mcap(path: &Path, schema: &str, contract_version: &str, compression: &str) {
     let (py, pp) = python();
