@@ -185,13 +185,19 @@ impl OutDir {
         }
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
-        if let Some((other, pid)) = live_other_role(dir, role) {
+        let refusal = match live_other_role(dir, role) {
+            Ok(None) => None,
+            Ok(Some((other, pid))) => Some(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid }),
+            // not known to be free: refused, not taken blind
+            Err(source) => Some(io(source)),
+        };
+        if let Some(refusal) = refusal {
             // refused: nothing of ours stays in the live run's folder (a lock file left there
             // would make it look like a run of this role, e.g. to --keep-runs)
             if created {
                 let _ = std::fs::remove_file(&lock_path);
             }
-            return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid });
+            return Err(refusal);
         }
         // ours now: say who holds it (for the message a refused process prints)
         let _ = lock.set_len(0).and_then(|_| lock.write_all(format!("{}\n", std::process::id()).as_bytes()));
@@ -250,17 +256,22 @@ pub(crate) fn try_flock(file: &File, exclusive: bool) -> io::Result<bool> {
 }
 
 /// Another role's lock in `dir` that a live process holds: (role, pid). Probed with a shared
-/// lock, so two claimants probing at once do not take each other for live runs.
-fn live_other_role(dir: &Path, role: &str) -> Option<(String, String)> {
-    for entry in std::fs::read_dir(dir).ok()?.flatten() {
+/// lock, so two claimants probing at once do not take each other for live runs. An error when
+/// that cannot be told: the folder cannot be listed, or another role's lock file cannot be
+/// opened and probed (a symbolic link, an unreadable file).
+fn live_other_role(dir: &Path, role: &str) -> io::Result<Option<(String, String)>> {
+    let unprobed = |path: &Path, e: io::Error| io::Error::new(e.kind(), format!("cannot tell whether {} is a live run's lock: {e}", path.display()));
+    for entry in std::fs::read_dir(dir).map_err(|e| io::Error::new(e.kind(), format!("cannot list it to look for a live run of another role: {e}")))? {
+        let entry = entry?;
         let name = entry.file_name();
         let Some(other) = lock_role(&name).filter(|r| *r != role) else { continue };
-        let Ok(f) = open_lock(&entry.path(), false) else { continue };
-        if try_flock(&f, false).is_ok_and(|free| !free) {
-            return Some((other.to_string(), holder(&f)));
+        let path = entry.path();
+        let f = open_lock(&path, false).map_err(|e| unprobed(&path, e))?;
+        if !try_flock(&f, false).map_err(|e| unprobed(&path, e))? {
+            return Ok(Some((other.to_string(), holder(&f))));
         }
     }
-    None
+    Ok(None)
 }
 
 /// Creates (or truncates) a regular output file, refusing FIFOs, devices and symbolic links
@@ -466,6 +477,22 @@ mod tests {
         let _c = OutDir::claim("--out", &d, "controller").unwrap();
         let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
         assert!(e.contains("in use by a live controller"), "{e}");
+    }
+
+    #[test]
+    fn another_roles_lock_that_cannot_be_probed_refuses_the_claim() {
+        let d = scratch("unprobed");
+        std::fs::write(d.join("summary.json"), "earlier\n").unwrap();
+        // a link where a plant's lock would be: open without following fails, so whether a
+        // live plant holds the folder cannot be told
+        std::os::unix::fs::symlink(d.join("elsewhere"), d.join(".plant.lock")).unwrap();
+        let e = OutDir::claim("--out", &d, "controller").unwrap_err().to_string();
+        assert!(e.starts_with("--out ") && e.contains(".plant.lock") && e.contains("cannot tell whether"), "{e}");
+        assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file");
+        assert_eq!(std::fs::read_to_string(d.join("summary.json")).unwrap(), "earlier\n");
+        // its own role's lock as a link is refused by the claim's own open
+        let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
+        assert!(e.contains("--out"), "{e}");
     }
 
     #[test]
