@@ -58,7 +58,19 @@ impl Recorder {
                 let code = s.code().map_or(1, |c| c.clamp(1, 255) as u8);
                 return Err(Fail::Passed { code, message: format!("--record {}: the recorder exited with {s} before recording (see {})", spec.file.display(), spec.out.join("stderr.log").display()) });
             }
-            if started.elapsed() > READY_TIMEOUT || runtime::signals::stop_requested() {
+            if runtime::signals::stop_requested() {
+                // stopped, not failed: the recorder ends its (empty) file, the exit is the signal's
+                signal(&proc, libc::SIGTERM);
+                let asked = Instant::now();
+                while matches!(proc.child.try_wait(), Ok(None)) && asked.elapsed() < Duration::from_secs(1) {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                signal(&proc, libc::SIGKILL);
+                let _ = proc.child.wait();
+                let message = format!("--record {}: stopped by a signal before the recorder had subscribed", spec.file.display());
+                return Err(Fail::Passed { code: runtime::signals::exit_code(), message });
+            }
+            if started.elapsed() > READY_TIMEOUT {
                 signal(&proc, libc::SIGKILL);
                 let _ = proc.child.wait();
                 return Err(Fail::Failed(format!("--record {}: the recorder did not subscribe within {READY_TIMEOUT:?}", spec.file.display())));
@@ -75,7 +87,7 @@ impl Recorder {
         // A stopped rehearsal's run ended ABORTED, so the recorder's --exit-after-final never
         // comes: end it now. Every sample is published by now (the loop's processes are gone)
         // and a SIGTERM'd recorder keeps every sample published before the signal.
-        let mut termed = runtime::signals::stop_requested();
+        let mut termed = runtime::signals::stop_requested() && matches!(self.proc.child.try_wait(), Ok(None));
         if termed {
             signal(&self.proc, libc::SIGTERM);
         }

@@ -259,6 +259,48 @@ fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_ke
     assert_eq!(flags & (FINAL | ABORTED), FINAL | ABORTED, "the last recorded state is the aborted final one: flags {flags:#x}");
 }
 
+/// Ctrl-C as a recorded rehearsal starts, whether the recorder has started, subscribed or
+/// not: the rehearsal exits 130 naming the stop, never 1 with a recorder that "did not
+/// subscribe"; and a recorder that ended on its own before the launcher looked is reported
+/// as such, not as stopped by SIGTERM.
+#[test]
+fn ctrl_c_at_a_recorded_rehearsals_start_or_end_is_a_stop_and_says_what_the_recorder_did() {
+    let start_of = |tag: &str, args: &[&str]| {
+        let dir = TempDir::new(tag);
+        let prefix = unique_prefix(tag);
+        let mut c = command("rehearse");
+        c.args(["--no-plots", "--prefix", &prefix]).args(args).arg("--out").arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
+        (dir, Proc::spawn("rehearse --record", c))
+    };
+    let wait_for = |path: &Path| {
+        let t0 = Instant::now();
+        while !path.exists() {
+            assert!(t0.elapsed() < Duration::from_secs(120), "{} never appeared", path.display());
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    };
+    // at the start: once the rehearsal holds its folder (its handler is installed by then)
+    for round in 0..3 {
+        let (dir, p) = start_of(&format!("recst{round}"), &["--solver", "clarabel"]);
+        wait_for(&dir.join("run/config.toml"));
+        std::thread::sleep(Duration::from_millis(5 * round));
+        p.signal(libc::SIGINT);
+        let out = p.finish();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(130), "round {round}: {err}");
+        assert!(!err.contains("did not subscribe"), "round {round}: a stop reported as a recorder failure: {err}");
+    }
+    // at the end: a 2-s lockstep run with the IPM ends in well under a second
+    let (dir, p) = start_of("recend", &["--solver", "ipm", "--duration", "2"]);
+    wait_for(&dir.join("run/controller/summary.json"));
+    p.signal(libc::SIGINT);
+    let out = p.finish();
+    assert!(matches!(out.status.code(), Some(0) | Some(130)), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = &read_json(&dir.join("run/summary.json"))["recording"];
+    let (exit, termed) = (r["exit"].as_u64().unwrap(), r["stopped_by_sigterm"].as_bool().unwrap());
+    assert!((exit == 0 && !termed) || (exit == 143 && termed), "recording exit {exit} with stopped_by_sigterm {termed}: {r}");
+}
+
 /// Writes an MCAP file with the Python writer: a channel with `schema` and metadata.
 fn foreign_mcap(path: &Path, schema: &str, contract_version: &str, compression: &str) {
     let (py, pp) = python();
