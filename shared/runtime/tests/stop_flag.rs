@@ -1,11 +1,12 @@
 //! A stop request that is no EINTR (the signal landed between the caller's look at the stop
 //! flag and the poll) still ends a wait: a wait for the peer within one presence slice, and a
-//! wait for a state at once on an endpoint with `end_waits_on_stop`. Its own test binary: the
-//! stop flag is process-wide (both tests set it; neither needs it clear).
+//! wait for a state (its spin window too) at once on an endpoint with `end_waits_on_stop`.
+//! Its own test binary: the stop flag is process-wide (every test sets it; none needs it
+//! clear).
 
 use std::time::{Duration, Instant};
 
-use runtime::ipc::{ControllerEndpoint, IpcError, ScratchDomain, WaitResult};
+use runtime::ipc::{ControllerEndpoint, IpcError, ScratchDomain, WaitMode, WaitResult};
 use runtime::signals;
 
 #[test]
@@ -46,4 +47,20 @@ fn a_stop_requested_before_the_poll_ends_the_wait_for_a_state_when_asked_to() {
     }
     let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     assert_eq!(unsafe { libc::poll(&mut pfd, 1, 0) }, 1, "the stop descriptor is readable");
+}
+
+#[test]
+fn a_stop_ends_a_long_spin_window_when_asked_to() {
+    let prefix = testkit::unique_prefix("stopspin");
+    let mut domain = ScratchDomain::new(&prefix);
+    // the longest window the binaries accept (--spin-us 1000000)
+    domain.0.wait = WaitMode::SpinThenBlock { spin_us: 1_000_000 };
+    let mut ctl = ControllerEndpoint::new(&domain.0).unwrap();
+    signals::install();
+    signals::request_stop();
+    ctl.end_waits_on_stop(true);
+    let t0 = Instant::now();
+    let r = ctl.wait_state(Duration::from_secs(30)).unwrap();
+    assert!(matches!(r, WaitResult::Interrupted), "{r:?}");
+    assert!(t0.elapsed() < Duration::from_millis(500), "the spin went on for {:?}", t0.elapsed());
 }

@@ -309,6 +309,10 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
                 if mono_now_ns() >= spin_end {
                     break;
                 }
+                // a spin window may be long (--spin-us up to 1 s): a stop ends it too
+                if self.stop_wakes && crate::signals::stop_requested() {
+                    return Ok(WaitResult::Interrupted);
+                }
                 core::hint::spin_loop();
             }
         }
