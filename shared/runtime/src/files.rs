@@ -221,6 +221,9 @@ fn holder(lock: &File) -> String {
     if pid.is_empty() { "unknown".into() } else { pid.into() }
 }
 
+/// The roles that claim output folders (`OutDir::claim`'s `role`).
+const ROLES: [&str; 5] = ["plant", "controller", "offline", "campaign", "rehearse"];
+
 /// The role whose lock file `name` is (`.<role>.lock`).
 pub(crate) fn lock_role(name: &std::ffi::OsStr) -> Option<&str> {
     name.to_str()?.strip_prefix('.')?.strip_suffix(".lock").filter(|r| !r.is_empty())
@@ -266,9 +269,19 @@ fn live_other_role(dir: &Path, role: &str) -> io::Result<Option<(String, String)
         let name = entry.file_name();
         let Some(other) = lock_role(&name).filter(|r| *r != role) else { continue };
         let path = entry.path();
-        let f = open_lock(&path, false).map_err(|e| unprobed(&path, e))?;
-        if !try_flock(&f, false).map_err(|e| unprobed(&path, e))? {
-            return Ok(Some((other.to_string(), holder(&f))));
+        // a lock of one of this project's roles must be probed; another `.x.lock` counts
+        // only when it is held
+        let known = ROLES.contains(&other);
+        let f = match open_lock(&path, false) {
+            Ok(f) => f,
+            Err(e) if known => return Err(unprobed(&path, e)),
+            Err(_) => continue,
+        };
+        match try_flock(&f, false) {
+            Ok(false) => return Ok(Some((other.to_string(), holder(&f)))),
+            Ok(true) => {}
+            Err(e) if known => return Err(unprobed(&path, e)),
+            Err(_) => {}
         }
     }
     Ok(None)
@@ -493,6 +506,10 @@ mod tests {
         // its own role's lock as a link is refused by the claim's own open
         let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
         assert!(e.contains("--out"), "{e}");
+        // a `.x.lock` of no role of this project that cannot be opened is not a live run
+        let other = scratch("unprobed-foreign");
+        std::os::unix::fs::symlink(other.join("elsewhere"), other.join(".foo.lock")).unwrap();
+        assert!(OutDir::claim("--out", &other, "controller").is_ok());
     }
 
     #[test]
