@@ -179,7 +179,13 @@ impl OutDir {
         std::fs::create_dir_all(dir).map_err(io)?;
         let lock_path = dir.join(format!(".{role}.lock"));
         let created = std::fs::symlink_metadata(&lock_path).is_err();
-        let mut lock = open_lock(&lock_path, true).map_err(io)?;
+        // errors about the lock itself name the lock file, not only the folder
+        let lock_io = |source| OutputError::Io { option, path: lock_path.clone(), source };
+        let mut lock = open_lock(&lock_path, true).map_err(lock_io)?;
+        let kind = lock.metadata().map_err(lock_io)?.file_type();
+        if !kind.is_file() {
+            return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&kind) });
+        }
         if !try_flock(&lock, true).map_err(io)? {
             return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.into(), pid: holder(&lock) });
         }
@@ -503,9 +509,14 @@ mod tests {
         assert!(e.starts_with("--out ") && e.contains(".plant.lock") && e.contains("cannot tell whether"), "{e}");
         assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file");
         assert_eq!(std::fs::read_to_string(d.join("summary.json")).unwrap(), "earlier\n");
-        // its own role's lock as a link is refused by the claim's own open
+        // its own role's lock as a link is refused by the claim's own open, naming the file
         let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
-        assert!(e.contains("--out"), "{e}");
+        assert!(e.starts_with("--out ") && e.contains(".plant.lock"), "{e}");
+        // as a FIFO, it is refused without blocking, and nothing is written into it
+        let fifo = scratch("fifo-lock");
+        testkit::mkfifo(&fifo.join(".controller.lock"));
+        let e = OutDir::claim("--out", &fifo, "controller").unwrap_err().to_string();
+        assert!(e.contains(".controller.lock") && e.contains("not a regular file"), "{e}");
         // a `.x.lock` of no role of this project that cannot be opened is not a live run
         let other = scratch("unprobed-foreign");
         std::os::unix::fs::symlink(other.join("elsewhere"), other.join(".foo.lock")).unwrap();
