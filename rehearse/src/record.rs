@@ -105,6 +105,9 @@ impl Recorder {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        json!({"file": self.file.display().to_string(), "exit": status_code(&self.proc), "stopped_by_sigterm": termed})
+        // ended by the launcher's SIGTERM (128 + 15), not by its own end racing the signal
+        let exit = status_code(&self.proc);
+        let stopped_by_sigterm = termed && exit == json!(128 + libc::SIGTERM);
+        json!({"file": self.file.display().to_string(), "exit": exit, "stopped_by_sigterm": stopped_by_sigterm})
     }
 }
