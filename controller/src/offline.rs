@@ -226,7 +226,7 @@ struct OfflineSummary<'a> {
 /// The summary is rewritten after each case, so an interrupted run leaves a valid file.
 pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, OfflineError> {
     // as every run's --out: not the folder of a live plant, controller or other offline run
-    let _claim = runtime::files::OutDir::claim("--out", &run.out, "offline").map_err(OfflineError::OutDir)?;
+    let _claim = runtime::files::OutDir::claim("--out", &run.out, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
     for (i, case) in run.cases.iter().enumerate() {
@@ -238,7 +238,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
                 return Err(runtime::files::OutputError::NotRegular { path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
             }
         }
-        let _case_claim = runtime::files::OutDir::claim("--out", &dir, "offline").map_err(OfflineError::OutDir)?;
+        let _case_claim = runtime::files::OutDir::claim("--out", &dir, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;
         let csv_path = dir.join("trajectory.csv");
         let file = runtime::files::create_regular(&csv_path)?;
         let mut csv = BufWriter::new(file);

@@ -17,7 +17,7 @@ use shared::contract::{mono_now_ns, new_run_id, state_flags, torque_flags, verdi
 use runtime::faults::{FaultArgs, FaultKind, FaultSchedule};
 use runtime::ipc::{ControllerEndpoint, IpcConfig, WaitMode, WaitResult};
 use shared::model::State;
-use runtime::files::{write_atomic, OutDir, OutputError, RowFile, RowWriteError};
+use runtime::files::{write_atomic, OutDir, OutputError, Role, RowFile, RowWriteError};
 use runtime::ipc::IpcError;
 use runtime::rt::{RtArgs, RtReport};
 use runtime::log_limit::{held_back_note, LogLimiter};
@@ -762,7 +762,7 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
     // every wait below leads out of the loop on Interrupted, so a SIGTERM that lands just
     // before a wait for a state ends it too (not up to --state-timeout later)
     endpoint.end_waits_on_stop(true);
-    let out = opts.runs.claim(&opts.out, "controller").map_err(RunError::OutDir)?;
+    let out = opts.runs.claim(&opts.out, Role::Controller).map_err(RunError::OutDir)?;
     eprintln!("controller: writing to {}", out.path().display());
     let mut session = Session::new(config, opts, rt, out, law, seeded)?;
     // endpoint up, outputs claimed: systemd may start what is ordered after this unit

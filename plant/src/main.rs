@@ -27,7 +27,7 @@ use runtime::faults::FaultArgs;
 use shared::model::{integrate_zoh, Input, State};
 use shared::contract::{new_run_id, DEFAULT_PREFIX};
 use runtime::ipc::{IpcConfig, IpcError, PlantEndpoint, WaitMode};
-use runtime::files::{read_head_and_tail, RowFile, RESUME_TAIL_BYTES};
+use runtime::files::{read_head_and_tail, Role, RowFile, RESUME_TAIL_BYTES};
 use runtime::rt::RtArgs;
 use runtime::runs::RunsArgs;
 
@@ -300,7 +300,7 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
         Err(e) => return Err(Fail::Failed(e.to_string())),
     };
     // (after reading --resume-from: it may name the file this run is about to replace)
-    let out = cli.runs.claim(&cli.out, "plant").map_err(|e| Fail::BadInput(e.to_string()))?;
+    let out = cli.runs.claim(&cli.out, Role::Plant).map_err(|e| Fail::BadInput(e.to_string()))?;
     eprintln!("plant: writing to {}", out.path().display());
     let csv_path = out.join("plant.csv");
     let file = RowFile::create(&csv_path, PLANT_CSV_HEADER).map_err(|e| Fail::BadInput(e.to_string()))?;

@@ -4,7 +4,7 @@
 use std::fs;
 use std::path::Path;
 
-use runtime::files::OutDir;
+use runtime::files::{OutDir, Role};
 use runtime::runs::{claim_new_run, point_latest};
 
 use crate::cli::Cli;
@@ -27,7 +27,7 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
     cli.runs.validate().map_err(|e| bad(e.to_string()))?;
     let Some(dir) = &cli.out else {
         let root = cli.runs.out_root.clone().unwrap_or_else(|| DEFAULT_OUT_ROOT.into());
-        let (claim, removed) = claim_new_run(&root, cli.runs.keep_runs, "rehearse").map_err(|e| bad(e.to_string()))?;
+        let (claim, removed) = claim_new_run(&root, cli.runs.keep_runs, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
         for r in &removed {
             eprintln!("rehearse: --keep-runs {}: removed the old run {}", cli.runs.keep_runs, r.display());
         }
@@ -36,9 +36,10 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
         }
         return Ok(claim);
     };
-    let claim = OutDir::claim("--out", dir, "rehearse").map_err(|e| bad(e.to_string()))?;
+    let claim = OutDir::claim("--out", dir, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
     if let Some(found) = earlier_run(dir) {
         if !cli.replace {
+            claim.abandon();
             return Err(bad(format!(
                 "--out {}: holds an earlier run ({found}); give --replace to replace it, or leave --out out for a new folder per run",
                 dir.display()

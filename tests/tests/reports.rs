@@ -140,6 +140,14 @@ fn an_out_holding_an_earlier_run_is_refused_whole_unless_replace_is_given() {
     let old_pid = serde_json::from_slice::<serde_json::Value>(&before[0]).unwrap()["provenance"]["pid"].clone();
     assert_ne!(read_json(&out_dir.join("summary.json"))["provenance"]["pid"], old_pid, "the new run's summary");
     assert_eq!(read(&out_dir.join("notes.txt")), "the operator's own file", "--replace removes only a run's own files");
+    // a folder with another tool's earlier run: refused, and the refused run leaves no lock
+    let other = dir.join("other");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(other.join("trajectory.csv"), "t\n").unwrap();
+    let out = run("rehearse", rehearse(&["--out", other.to_str().unwrap()], &[]));
+    expect_exit("rehearse on another run", &out, 2, &["--out", "earlier run"]);
+    let left: Vec<_> = std::fs::read_dir(&other).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(left, ["trajectory.csv"], "a refused run left something in the folder");
     // --replace without --out has nothing to replace
     expect_exit("--replace alone", &run("rehearse", rehearse(&["--replace"], &[])), 2, &["--out"]);
 }

@@ -184,7 +184,7 @@ fn offline_refuses_a_case_folder_that_is_a_live_run_or_a_link() {
     let dir = TempDir::new("offcase");
     let out = dir.join("x");
     let case = out.join("m1.000_i1.000");
-    let live = runtime::files::OutDir::claim("--out", &case, "controller").unwrap();
+    let live = runtime::files::OutDir::claim("--out", &case, runtime::files::Role::Controller).unwrap();
     std::fs::write(case.join("trajectory.csv"), "LIVE CONTROLLER DATA\n").unwrap();
     let offline = |out: &Path| {
         let mut c = command("controller");

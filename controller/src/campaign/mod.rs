@@ -213,7 +213,7 @@ impl Rows {
 /// Runs the campaign and writes `campaign.csv`, `solver_times.csv`, `campaign.json`, the
 /// worst runs' trajectories and the figures to `plan.out`.
 pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
-    let out = runtime::files::OutDir::claim("--out", &plan.out, "campaign").map_err(CampaignError::OutDir)?;
+    let out = runtime::files::OutDir::claim("--out", &plan.out, runtime::files::Role::Campaign).map_err(CampaignError::OutDir)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(plan.threads)
         .build()

@@ -168,26 +168,44 @@ pub enum OutputError {
 pub struct OutDir {
     path: PathBuf,
     _lock: File,
+    lock_path: PathBuf,
+    /// This claim made the lock file (it was not there from an earlier run).
+    created: bool,
 }
 
 impl OutDir {
     /// Creates `dir` if needed and takes its `<role>` lock without waiting. Refused with
     /// [`OutputError::InUse`] while another live process holds it. Nothing else in `dir` is
     /// touched.
-    pub fn claim(option: &'static str, dir: &Path, role: &'static str) -> Result<OutDir, OutputError> {
+    pub fn claim(option: &'static str, dir: &Path, role: Role) -> Result<OutDir, OutputError> {
         let io = |source| OutputError::Io { option, path: dir.to_path_buf(), source };
         std::fs::create_dir_all(dir).map_err(io)?;
-        let lock_path = dir.join(format!(".{role}.lock"));
+        let lock_path = dir.join(role.lock_name());
         let created = std::fs::symlink_metadata(&lock_path).is_err();
         // errors about the lock itself name the lock file, not only the folder
         let lock_io = |source| OutputError::Io { option, path: lock_path.clone(), source };
         let mut lock = open_lock(&lock_path, true).map_err(lock_io)?;
-        let kind = lock.metadata().map_err(lock_io)?.file_type();
-        if !kind.is_file() {
-            return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&kind) });
-        }
-        if !try_flock(&lock, true).map_err(io)? {
-            return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.into(), pid: holder(&lock) });
+        let mut attempts = 1;
+        loop {
+            let kind = lock.metadata().map_err(lock_io)?.file_type();
+            if !kind.is_file() {
+                return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&kind) });
+            }
+            if !try_flock(&lock, true).map_err(io)? {
+                return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.name().into(), pid: holder(&lock) });
+            }
+            // A refused claimant removes the lock file it made while holding it; one that
+            // opened that file just before and locks it just after would hold a file that is no
+            // longer in the folder. Held and still the folder's: ours.
+            if still_at(&lock, &lock_path) {
+                break;
+            }
+            if attempts == 3 {
+                let source = io::Error::new(io::ErrorKind::WouldBlock, format!("{} keeps being replaced", lock_path.display()));
+                return Err(OutputError::Io { option, path: dir.to_path_buf(), source });
+            }
+            attempts += 1;
+            lock = open_lock(&lock_path, true).map_err(lock_io)?;
         }
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
@@ -207,7 +225,17 @@ impl OutDir {
         }
         // ours now: say who holds it (for the message a refused process prints)
         let _ = lock.set_len(0).and_then(|_| lock.write_all(format!("{}\n", std::process::id()).as_bytes()));
-        Ok(OutDir { path: dir.to_path_buf(), _lock: lock })
+        Ok(OutDir { path: dir.to_path_buf(), _lock: lock, lock_path, created })
+    }
+
+    /// Gives the claim up before the run has written anything (it was refused after the
+    /// claim, e.g. for an earlier run in the folder): a lock file this claim made goes too, so
+    /// the refused run leaves the folder as it found it.
+    pub fn abandon(self) {
+        if self.created {
+            // removed while still held: no other claimant can hold this file meanwhile
+            let _ = std::fs::remove_file(&self.lock_path);
+        }
     }
 
     pub fn path(&self) -> &Path {
@@ -219,6 +247,15 @@ impl OutDir {
     }
 }
 
+/// Whether `path` still names the file `file` is open on.
+fn still_at(file: &File, path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (file.metadata(), std::fs::symlink_metadata(path)) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
+}
+
 /// The pid written in a held lock file ("unknown" when it has none yet).
 fn holder(lock: &File) -> String {
     let mut pid = String::new();
@@ -227,8 +264,42 @@ fn holder(lock: &File) -> String {
     if pid.is_empty() { "unknown".into() } else { pid.into() }
 }
 
-/// The roles that claim output folders (`OutDir::claim`'s `role`).
-const ROLES: [&str; 5] = ["plant", "controller", "offline", "campaign", "rehearse"];
+/// The processes that claim output folders; a role's lock is `<dir>/.<role>.lock`. One list,
+/// so a claim can tell this project's locks (which must be probed) from anyone else's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Plant,
+    Controller,
+    Offline,
+    Campaign,
+    Rehearse,
+}
+
+impl Role {
+    pub const ALL: [Role; 5] = [Role::Plant, Role::Controller, Role::Offline, Role::Campaign, Role::Rehearse];
+
+    /// The name in the lock file and in messages.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Plant => "plant",
+            Role::Controller => "controller",
+            Role::Offline => "offline",
+            Role::Campaign => "campaign",
+            Role::Rehearse => "rehearse",
+        }
+    }
+
+    /// This role's lock file name, `.<role>.lock`.
+    pub(crate) fn lock_name(self) -> String {
+        format!(".{}.lock", self.name())
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// The role whose lock file `name` is (`.<role>.lock`).
 pub(crate) fn lock_role(name: &std::ffi::OsStr) -> Option<&str> {
@@ -268,16 +339,16 @@ pub(crate) fn try_flock(file: &File, exclusive: bool) -> io::Result<bool> {
 /// lock, so two claimants probing at once do not take each other for live runs. An error when
 /// that cannot be told: the folder cannot be listed, or another role's lock file cannot be
 /// opened and probed (a symbolic link, an unreadable file).
-fn live_other_role(dir: &Path, role: &str) -> io::Result<Option<(String, String)>> {
+fn live_other_role(dir: &Path, role: Role) -> io::Result<Option<(String, String)>> {
     let unprobed = |path: &Path, e: io::Error| io::Error::new(e.kind(), format!("cannot tell whether {} is a live run's lock: {e}", path.display()));
     for entry in std::fs::read_dir(dir).map_err(|e| io::Error::new(e.kind(), format!("cannot list it to look for a live run of another role: {e}")))? {
         let entry = entry?;
         let name = entry.file_name();
-        let Some(other) = lock_role(&name).filter(|r| *r != role) else { continue };
+        let Some(other) = lock_role(&name).filter(|r| *r != role.name()) else { continue };
         let path = entry.path();
         // a lock of one of this project's roles must be probed; another `.x.lock` counts
         // only when it is held
-        let known = ROLES.contains(&other);
+        let known = Role::ALL.iter().any(|r| r.name() == other);
         let f = match open_lock(&path, false) {
             Ok(f) => f,
             Err(e) if known => return Err(unprobed(&path, e)),
@@ -484,18 +555,48 @@ mod tests {
     #[test]
     fn an_output_directory_has_one_live_owner_of_any_role() {
         let d = scratch("out");
-        let a = OutDir::claim("--out", &d, "plant").unwrap();
-        let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
+        let a = OutDir::claim("--out", &d, Role::Plant).unwrap();
+        let e = OutDir::claim("--out", &d, Role::Plant).unwrap_err().to_string();
         assert!(e.contains("in use by a live plant") && e.contains(&std::process::id().to_string()), "{e}");
         // nor may another role share it while the plant lives (both write summary.json)
-        let e = OutDir::claim("--out", &d, "controller").unwrap_err().to_string();
+        let e = OutDir::claim("--out", &d, Role::Controller).unwrap_err().to_string();
         assert!(e.contains("in use by a live plant"), "{e}");
         assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file in the live folder");
         drop(a);
         // a stale lock of another role (its process gone) does not hold the directory
-        let _c = OutDir::claim("--out", &d, "controller").unwrap();
-        let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
+        let _c = OutDir::claim("--out", &d, Role::Controller).unwrap();
+        let e = OutDir::claim("--out", &d, Role::Plant).unwrap_err().to_string();
         assert!(e.contains("in use by a live controller"), "{e}");
+    }
+
+    #[test]
+    fn an_abandoned_claim_removes_only_a_lock_file_it_made() {
+        let d = scratch("abandon");
+        std::fs::write(d.join("summary.json"), "earlier\n").unwrap();
+        OutDir::claim("--out", &d, Role::Rehearse).unwrap().abandon();
+        let names = |d: &Path| {
+            let mut n: Vec<String> = std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+            n.sort();
+            n
+        };
+        assert_eq!(names(&d), ["summary.json"]);
+        // the lock of an earlier run of the role was there before: it stays
+        drop(OutDir::claim("--out", &d, Role::Rehearse).unwrap());
+        OutDir::claim("--out", &d, Role::Rehearse).unwrap().abandon();
+        assert_eq!(names(&d), [".rehearse.lock", "summary.json"]);
+        assert_eq!(std::fs::read_to_string(d.join("summary.json")).unwrap(), "earlier\n");
+    }
+
+    #[test]
+    fn a_lock_file_replaced_after_it_was_opened_is_not_still_at_its_path() {
+        let d = scratch("still-at");
+        let p = d.join(".plant.lock");
+        let f = open_lock(&p, true).unwrap();
+        assert!(still_at(&f, &p));
+        std::fs::remove_file(&p).unwrap();
+        assert!(!still_at(&f, &p), "removed");
+        drop(open_lock(&p, true).unwrap());
+        assert!(!still_at(&f, &p), "another file at the same path");
     }
 
     #[test]
@@ -505,22 +606,22 @@ mod tests {
         // a link where a plant's lock would be: open without following fails, so whether a
         // live plant holds the folder cannot be told
         std::os::unix::fs::symlink(d.join("elsewhere"), d.join(".plant.lock")).unwrap();
-        let e = OutDir::claim("--out", &d, "controller").unwrap_err().to_string();
+        let e = OutDir::claim("--out", &d, Role::Controller).unwrap_err().to_string();
         assert!(e.starts_with("--out ") && e.contains(".plant.lock") && e.contains("cannot tell whether"), "{e}");
         assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file");
         assert_eq!(std::fs::read_to_string(d.join("summary.json")).unwrap(), "earlier\n");
         // its own role's lock as a link is refused by the claim's own open, naming the file
-        let e = OutDir::claim("--out", &d, "plant").unwrap_err().to_string();
+        let e = OutDir::claim("--out", &d, Role::Plant).unwrap_err().to_string();
         assert!(e.starts_with("--out ") && e.contains(".plant.lock"), "{e}");
         // as a FIFO, it is refused without blocking, and nothing is written into it
         let fifo = scratch("fifo-lock");
         testkit::mkfifo(&fifo.join(".controller.lock"));
-        let e = OutDir::claim("--out", &fifo, "controller").unwrap_err().to_string();
+        let e = OutDir::claim("--out", &fifo, Role::Controller).unwrap_err().to_string();
         assert!(e.contains(".controller.lock") && e.contains("not a regular file"), "{e}");
         // a `.x.lock` of no role of this project that cannot be opened is not a live run
         let other = scratch("unprobed-foreign");
         std::os::unix::fs::symlink(other.join("elsewhere"), other.join(".foo.lock")).unwrap();
-        assert!(OutDir::claim("--out", &other, "controller").is_ok());
+        assert!(OutDir::claim("--out", &other, Role::Controller).is_ok());
     }
 
     #[test]

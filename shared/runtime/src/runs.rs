@@ -13,7 +13,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 use shared::config::ConfigError;
 
-use crate::files::{lock_role, open_lock, try_flock, OutDir, OutputError};
+use crate::files::{lock_role, open_lock, try_flock, OutDir, OutputError, Role};
 
 /// Default of `--keep-runs`.
 pub const DEFAULT_KEEP_RUNS: usize = 20;
@@ -46,7 +46,7 @@ impl RunsArgs {
 
     /// Claims `out` (`--out`), or a new run folder under `--out-root`. Removed old runs are
     /// reported on stderr.
-    pub fn claim(&self, out: &Path, role: &'static str) -> Result<OutDir, OutputError> {
+    pub fn claim(&self, out: &Path, role: Role) -> Result<OutDir, OutputError> {
         match &self.out_root {
             None => OutDir::claim("--out", out, role),
             Some(root) => {
@@ -78,7 +78,7 @@ pub fn run_key(name: &str) -> Option<(String, u32)> {
 
 /// Creates and claims a new run folder under `root`, then removes this role's runs beyond the
 /// `keep` newest (see the module docs). Returns the claim and the folders removed.
-pub fn claim_new_run(root: &Path, keep: usize, role: &'static str) -> Result<(OutDir, Vec<PathBuf>), OutputError> {
+pub fn claim_new_run(root: &Path, keep: usize, role: Role) -> Result<(OutDir, Vec<PathBuf>), OutputError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| OutputError::Io { option: "--out-root", path, source }
@@ -130,15 +130,15 @@ pub fn point_latest(root: &Path, dir: &Path) -> io::Result<()> {
 
 /// Whether `dir` holds a lock file of another role: then it is not (only) this role's run,
 /// and pruning must not take it.
-fn has_other_role_lock(dir: &Path, role: &str) -> bool {
+fn has_other_role_lock(dir: &Path, role: Role) -> bool {
     std::fs::read_dir(dir).map_or(true, |d| {
-        d.flatten().any(|e| lock_role(&e.file_name()).is_some_and(|r| r != role))
+        d.flatten().any(|e| lock_role(&e.file_name()).is_some_and(|r| r != role.name()))
     })
 }
 
 /// Removes this role's runs beyond the `keep` newest; skips (and reports) what it cannot.
-fn prune(root: &Path, keep: usize, role: &str) -> Vec<PathBuf> {
-    let lock_name = format!(".{role}.lock");
+fn prune(root: &Path, keep: usize, role: Role) -> Vec<PathBuf> {
+    let lock_name = role.lock_name();
     let mut runs: Vec<((String, u32), PathBuf)> = match std::fs::read_dir(root) {
         Ok(d) => d
             .filter_map(|e| e.ok())
@@ -190,9 +190,9 @@ mod tests {
     fn latest_points_at_the_newest_run_and_a_foreign_latest_is_kept() {
         let dir = testkit::TempDir::new("latest");
         let root = dir.join("runs");
-        let (a, _) = claim_new_run(&root, 5, "rehearse").unwrap();
+        let (a, _) = claim_new_run(&root, 5, Role::Rehearse).unwrap();
         point_latest(&root, a.path()).unwrap();
-        let (b, _) = claim_new_run(&root, 5, "rehearse").unwrap();
+        let (b, _) = claim_new_run(&root, 5, Role::Rehearse).unwrap();
         point_latest(&root, b.path()).unwrap();
         assert_eq!(std::fs::read_link(root.join("latest")).unwrap(), PathBuf::from(b.path().file_name().unwrap()));
         assert_eq!(std::fs::canonicalize(root.join("latest")).unwrap(), std::fs::canonicalize(b.path()).unwrap());
@@ -217,7 +217,7 @@ mod tests {
             std::fs::write(p.join(".plant.lock"), "").unwrap();
             std::fs::write(p.join("plant.csv"), "seq\n").unwrap();
         }
-        let live = OutDir::claim("--out", &old[1], "plant").unwrap();
+        let live = OutDir::claim("--out", &old[1], Role::Plant).unwrap();
         let ctrl = root.join("20200101T000000Z-2");
         std::fs::create_dir(&ctrl).unwrap();
         std::fs::write(ctrl.join(".controller.lock"), "").unwrap();
@@ -228,18 +228,18 @@ mod tests {
         std::fs::write(shared.join(".plant.lock"), "").unwrap();
         std::fs::write(shared.join(".controller.lock"), "").unwrap();
 
-        let (a, removed) = claim_new_run(&root, 2, "plant").unwrap();
+        let (a, removed) = claim_new_run(&root, 2, Role::Plant).unwrap();
         // 4 plant runs, keep 2: the two oldest go, but the claimed one stays
         assert_eq!(removed, vec![old[0].clone()]);
         assert!(shared.is_dir(), "a folder with another role's lock was pruned");
         assert!(old[1].is_dir() && old[2].is_dir() && ctrl.is_dir() && root.join("notes").is_dir());
         assert!(a.path().starts_with(&root) && run_key(a.path().file_name().unwrap().to_str().unwrap()).is_some());
         // same second: a numbered name, never the live one
-        let (b, removed) = claim_new_run(&root, 2, "plant").unwrap();
+        let (b, removed) = claim_new_run(&root, 2, Role::Plant).unwrap();
         assert_ne!(a.path(), b.path());
         assert_eq!(removed, vec![old[2].clone()], "the oldest free run goes; the claimed one stays");
         drop(live);
-        let (_c, removed) = claim_new_run(&root, 2, "plant").unwrap();
+        let (_c, removed) = claim_new_run(&root, 2, Role::Plant).unwrap();
         // now old[1] is free; a and b are still claimed by this test
         assert_eq!(removed, vec![old[1].clone()]);
         assert!(a.path().is_dir() && b.path().is_dir(), "claimed runs are kept beyond the limit");
