@@ -18,6 +18,8 @@ use crate::Fail;
 /// How long the recorder may take to subscribe, and to end after the loop.
 const READY_TIMEOUT: Duration = Duration::from_secs(20);
 const END_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long a recorder stopped before it subscribed may take to end its empty file.
+const STOP_GRACE: Duration = Duration::from_secs(1);
 
 pub struct Recorder {
     proc: Proc,
@@ -33,6 +35,30 @@ pub struct RecordSpec<'a> {
     pub config: &'a Path,
     /// `KEY=VALUE` metadata entries (the loop's command lines).
     pub meta: Vec<String>,
+}
+
+/// Whether the recorder has ended (its status is then recorded, so it is never signalled
+/// after it was reaped).
+fn exited(proc: &mut Proc) -> bool {
+    if proc.status.is_none() {
+        if let Ok(Some(s)) = proc.child.try_wait() {
+            proc.status = Some(s);
+        }
+    }
+    proc.status.is_some()
+}
+
+/// Ends the recorder: SIGTERM (it finishes its file), up to `grace` to exit, then SIGKILL.
+fn end(proc: &mut Proc, grace: Duration) {
+    signal(proc, libc::SIGTERM);
+    let asked = Instant::now();
+    while !exited(proc) && asked.elapsed() < grace {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if !exited(proc) {
+        signal(proc, libc::SIGKILL);
+        proc.status = proc.child.wait().ok();
+    }
 }
 
 fn status_code(p: &Proc) -> Value {
@@ -54,25 +80,18 @@ impl Recorder {
         let mut proc = launch(&Launch { role: "recorder", instance: 1, wrapper: &[], program: spec.program, args: &args, out: spec.out, service: true })?;
         let started = Instant::now();
         while !ready.exists() {
-            if let Ok(Some(s)) = proc.child.try_wait() {
+            if let (true, Some(s)) = (exited(&mut proc), proc.status) {
                 let code = s.code().map_or(1, |c| c.clamp(1, 255) as u8);
                 return Err(Fail::Passed { code, message: format!("--record {}: the recorder exited with {s} before recording (see {})", spec.file.display(), spec.out.join("stderr.log").display()) });
             }
             if runtime::signals::stop_requested() {
                 // stopped, not failed: the recorder ends its (empty) file, the exit is the signal's
-                signal(&proc, libc::SIGTERM);
-                let asked = Instant::now();
-                while matches!(proc.child.try_wait(), Ok(None)) && asked.elapsed() < Duration::from_secs(1) {
-                    std::thread::sleep(Duration::from_millis(10));
-                }
-                signal(&proc, libc::SIGKILL);
-                let _ = proc.child.wait();
+                end(&mut proc, STOP_GRACE);
                 let message = format!("--record {}: stopped by a signal before the recorder had subscribed", spec.file.display());
                 return Err(Fail::Passed { code: runtime::signals::exit_code(), message });
             }
             if started.elapsed() > READY_TIMEOUT {
-                signal(&proc, libc::SIGKILL);
-                let _ = proc.child.wait();
+                end(&mut proc, Duration::ZERO);
                 return Err(Fail::Failed(format!("--record {}: the recorder did not subscribe within {READY_TIMEOUT:?}", spec.file.display())));
             }
             std::thread::sleep(Duration::from_millis(10));
@@ -83,27 +102,18 @@ impl Recorder {
     /// After the loop: waits for the recorder to end (SIGTERM after [`END_TIMEOUT`], or at
     /// once when the rehearsal was stopped); returns the summary's `recording` object.
     pub fn finish(mut self) -> Value {
-        let started = Instant::now();
         // A stopped rehearsal's run ended ABORTED, so the recorder's --exit-after-final never
         // comes: end it now. Every sample is published by now (the loop's processes are gone)
         // and a SIGTERM'd recorder keeps every sample published before the signal.
-        let mut termed = runtime::signals::stop_requested() && matches!(self.proc.child.try_wait(), Ok(None));
-        if termed {
-            signal(&self.proc, libc::SIGTERM);
+        if !runtime::signals::stop_requested() {
+            let started = Instant::now();
+            while !exited(&mut self.proc) && started.elapsed() < END_TIMEOUT {
+                std::thread::sleep(Duration::from_millis(10));
+            }
         }
-        loop {
-            if let Ok(Some(s)) = self.proc.child.try_wait() {
-                self.proc.status = Some(s);
-                break;
-            }
-            if !termed && started.elapsed() > END_TIMEOUT {
-                signal(&self.proc, libc::SIGTERM);
-                termed = true;
-            }
-            if started.elapsed() > 3 * END_TIMEOUT {
-                signal(&self.proc, libc::SIGKILL);
-            }
-            std::thread::sleep(Duration::from_millis(10));
+        let termed = !exited(&mut self.proc);
+        if termed {
+            end(&mut self.proc, 2 * END_TIMEOUT);
         }
         // ended by the launcher's SIGTERM (128 + 15), not by its own end racing the signal
         let exit = status_code(&self.proc);

@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use testkit::{command, expect_exit, expect_success, read_json, run, unique_prefix, workspace_root, Csv, Proc, TempDir};
+use testkit::{command, expect_exit, expect_success, read_json, run, unique_prefix, wait_for_file, wait_for_lines, workspace_root, Csv, Proc, TempDir};
 
 
 /// A Python with the `mcap` package: `python/.venv` when it has it, else `mcap` installed once
@@ -234,12 +234,8 @@ fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_ke
     // clarabel, 200 steps of about 90 ms: far longer than the test waits
     c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
     let p = Proc::spawn("rehearse --record", c);
-    let csv = dir.join("run/controller/trajectory.csv");
-    let start = Instant::now();
-    while std::fs::read_to_string(&csv).map_or(0, |t| t.lines().count()) < 4 {
-        assert!(start.elapsed() < Duration::from_secs(120), "the loop never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    // the loop runs: a few answered steps
+    wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
     p.signal(libc::SIGINT);
     let signalled = Instant::now();
     let out = p.finish();
@@ -272,13 +268,7 @@ fn ctrl_c_at_a_recorded_rehearsals_start_or_end_is_a_stop_and_says_what_the_reco
         c.args(["--no-plots", "--prefix", &prefix]).args(args).arg("--out").arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
         (dir, Proc::spawn("rehearse --record", c))
     };
-    let wait_for = |path: &Path| {
-        let t0 = Instant::now();
-        while !path.exists() {
-            assert!(t0.elapsed() < Duration::from_secs(120), "{} never appeared", path.display());
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    };
+    let wait_for = |path: &Path| wait_for_file(path, Duration::from_secs(120));
     // at the start: once the rehearsal holds its folder (its handler is installed by then)
     for round in 0..3 {
         let (dir, p) = start_of(&format!("recst{round}"), &["--solver", "clarabel"]);

@@ -7,9 +7,9 @@
 
 use std::path::Path;
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use testkit::{check_stats, command, compare_trajectories, expect_success, read_json, run, unique_prefix, Csv, Proc, TempDir};
+use testkit::{check_stats, command, compare_trajectories, expect_success, read_json, run, unique_prefix, wait_for_lines, Csv, Proc, TempDir};
 use serde_json::Value;
 use shared::contract::state_flags;
 use runtime::ipc::IpcConfig;
@@ -358,11 +358,7 @@ fn ctrl_c_stops_both_processes_with_their_outputs_written() {
     let p = Proc::spawn("rehearse", c);
     // wait until the loop runs (a few answered steps), then Ctrl-C the launcher
     let csv = dir.join("controller/trajectory.csv");
-    let start = Instant::now();
-    while std::fs::read_to_string(&csv).map_or(0, |t| t.lines().count()) < 4 {
-        assert!(start.elapsed() < Duration::from_secs(120), "the loop never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_lines(&csv, 4, Duration::from_secs(120));
     p.signal(libc::SIGINT);
     let out = p.finish();
     assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));

@@ -366,6 +366,26 @@ pub fn assert_no_panic(dir: &Path, texts: &[&[u8]]) {
     }
 }
 
+/// Waits until `path` exists; fails the test after `limit` (a bound against hangs, not a
+/// timing assertion).
+pub fn wait_for_file(path: &Path, limit: Duration) {
+    let t0 = Instant::now();
+    while !path.exists() {
+        assert!(t0.elapsed() < limit, "{} did not appear within {limit:?}", path.display());
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Waits until the text file `path` has at least `lines` lines (e.g. a CSV's header and
+/// rows: the loop is running); fails the test after `limit`.
+pub fn wait_for_lines(path: &Path, lines: usize, limit: Duration) {
+    let t0 = Instant::now();
+    while std::fs::read_to_string(path).map_or(0, |t| t.lines().count()) < lines {
+        assert!(t0.elapsed() < limit, "{} did not reach {lines} lines within {limit:?}", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The run exited `code` and its stderr mentions every one of `words` (and no panic).
 pub fn expect_exit(name: &str, out: &Output, code: i32, words: &[&str]) {
     let err = String::from_utf8_lossy(&out.stderr);
