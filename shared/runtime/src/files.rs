@@ -9,7 +9,8 @@
 //!   created, opened for writing or truncated: an exclusive `flock` on `<dir>/.<role>.lock`,
 //!   held for the process's life (the kernel drops it when the process dies, `kill -9`
 //!   included). A second process on the same directory, of the same role or another, is
-//!   refused, so it cannot damage the live run's records.
+//!   refused, so it cannot damage the live run's records. A refused claim removes a lock file
+//!   it made, and a claim only counts once the file it locked is still the one at the path.
 //! * **Record files** ([`RowFile`]) take one whole row per `write(2)`; when a write fails
 //!   (full disk: a partial write, then `ENOSPC`) the file is cut back to its last whole row and
 //!   the error names the file and the row, so a row on disk is whole or absent.
@@ -181,7 +182,7 @@ impl OutDir {
         let io = |source| OutputError::Io { option, path: dir.to_path_buf(), source };
         std::fs::create_dir_all(dir).map_err(io)?;
         let lock_path = dir.join(role.lock_name());
-        let created = std::fs::symlink_metadata(&lock_path).is_err();
+        let mut created = std::fs::symlink_metadata(&lock_path).is_err();
         // errors about the lock itself name the lock file, not only the folder
         let lock_io = |source| OutputError::Io { option, path: lock_path.clone(), source };
         let mut lock = open_lock(&lock_path, true).map_err(lock_io)?;
@@ -205,6 +206,7 @@ impl OutDir {
                 return Err(OutputError::Io { option, path: dir.to_path_buf(), source });
             }
             attempts += 1;
+            created = std::fs::symlink_metadata(&lock_path).is_err();
             lock = open_lock(&lock_path, true).map_err(lock_io)?;
         }
         // A live process of another role in the same directory would write its summary.json
@@ -585,6 +587,34 @@ mod tests {
         OutDir::claim("--out", &d, Role::Rehearse).unwrap().abandon();
         assert_eq!(names(&d), [".rehearse.lock", "summary.json"]);
         assert_eq!(std::fs::read_to_string(d.join("summary.json")).unwrap(), "earlier\n");
+    }
+
+    #[test]
+    fn claims_racing_with_abandoned_claims_never_give_the_folder_two_owners() {
+        use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering::SeqCst};
+        let d = scratch("race");
+        let holders = AtomicU32::new(0);
+        let (claims, most) = (AtomicUsize::new(0), AtomicU32::new(0));
+        // every claimant gives its claim up with abandon, which removes the lock file it made:
+        // others open that file just before and lock it just after
+        std::thread::scope(|s| {
+            for _ in 0..3 {
+                s.spawn(|| {
+                    let t0 = std::time::Instant::now();
+                    while t0.elapsed() < std::time::Duration::from_millis(400) {
+                        if let Ok(claim) = OutDir::claim("--out", &d, Role::Rehearse) {
+                            most.fetch_max(holders.fetch_add(1, SeqCst) + 1, SeqCst);
+                            claims.fetch_add(1, SeqCst);
+                            std::thread::yield_now();
+                            holders.fetch_sub(1, SeqCst);
+                            claim.abandon();
+                        }
+                    }
+                });
+            }
+        });
+        assert!(claims.load(SeqCst) > 0, "no claim succeeded");
+        assert_eq!(most.load(SeqCst), 1, "two claimants held the folder at once ({} claims)", claims.load(SeqCst));
     }
 
     #[test]
