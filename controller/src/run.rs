@@ -383,7 +383,12 @@ impl<'a> Session<'a> {
             self.last_seq = None;
             self.rejected_streak = 0;
         }
-        self.plant_origin = origin;
+        // A sample outside the contract says nothing about who publishes this run: taking its
+        // publisher as the plant's would make a restarted rig whose first sample is refused
+        // look like the old one, whose last seq then refuses the new one's for good.
+        if sample.check_contract().is_ok() {
+            self.plant_origin = origin;
+        }
         if sample.has(state_flags::FINAL) && sample.check_contract().is_ok() && self.plant_run == Some(sample.plant_run_id) {
             // The plant's last sample ends the run whatever its values: a plant that ends in
             // its safe state (a state out of range) must not leave the controller waiting.

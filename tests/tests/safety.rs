@@ -546,7 +546,8 @@ fn a_flood_of_foreign_plant_runs_is_ignored_and_the_log_stays_small() {
 
 /// A plant restarted under the same run id (a new publisher whose seq starts again) is
 /// answered from its first state; a live plant whose seq goes back is not answered, and the
-/// controller says why. (The restarted plant's first 30 states went unanswered as repeats.)
+/// controller says why, also when the restarted plant's first sample is outside the contract.
+/// (The restarted plant's first 30 states went unanswered as repeats.)
 #[test]
 fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_is_named() {
     let dir = TempDir::new("sameid");
@@ -566,6 +567,12 @@ fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_i
     } // the first plant's endpoint is gone (a clean stop; a kill is found by the dead-node scan)
     let mut second = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
     assert!(second.wait_for_controller(Duration::from_secs(60)).unwrap());
+    // its first sample is outside the contract (another version): refused, and it must not
+    // make the restarted plant pass for the old one
+    let mut foreign = StateSample::new(run, 100, 10.0, z, state_flags::LOCKSTEP);
+    foreign.contract_version += 1;
+    second.publish_state(&foreign).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
     for k in 0..3 {
         second.publish_state(&StateSample::new(run, k, k as f64 * 0.1, z, state_flags::LOCKSTEP)).unwrap();
         assert!(answer(&mut second, k), "the restarted plant's state {k} (same run id) was not answered");
