@@ -19,7 +19,7 @@
 
 use std::fs::File;
 use std::io::{self, Read, Seek, SeekFrom, Write};
-use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+use std::os::unix::fs::{FileTypeExt, MetadataExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
 
 /// Largest `--config` file accepted, bytes (the paper's scenario written out is 2 KB).
@@ -161,6 +161,8 @@ pub enum OutputError {
     },
     #[error("{path}: is a {kind}, not a regular file")]
     NotRegular { path: PathBuf, kind: &'static str },
+    #[error("{path}: has {links} hard links (it is another file too); not written")]
+    HardLinked { path: PathBuf, links: u64 },
 }
 
 /// An output directory claimed by this process (see the module docs). Dropping it, or the
@@ -168,10 +170,11 @@ pub enum OutputError {
 #[derive(Debug)]
 pub struct OutDir {
     path: PathBuf,
-    _lock: File,
+    lock: File,
     lock_path: PathBuf,
-    /// This claim made the lock file (it was not there from an earlier run).
+    /// This claim made the lock file (it was not there from an earlier run), and the folder.
     created: bool,
+    made_dir: bool,
 }
 
 impl OutDir {
@@ -179,7 +182,17 @@ impl OutDir {
     /// [`OutputError::InUse`] while another live process holds it. Nothing else in `dir` is
     /// touched.
     pub fn claim(option: &'static str, dir: &Path, role: Role) -> Result<OutDir, OutputError> {
+        let claim = OutDir::claim_unannounced(option, dir, role)?;
+        claim.announce();
+        Ok(claim)
+    }
+
+    /// [`OutDir::claim`] without writing this process's pid into the lock yet (see
+    /// [`OutDir::announce`]): for a claimant that may still give the folder up, so that an
+    /// earlier run's lock file stays as it was.
+    pub fn claim_unannounced(option: &'static str, dir: &Path, role: Role) -> Result<OutDir, OutputError> {
         let io = |source| OutputError::Io { option, path: dir.to_path_buf(), source };
+        let made_dir = std::fs::symlink_metadata(dir).is_err();
         std::fs::create_dir_all(dir).map_err(io)?;
         let lock_path = dir.join(role.lock_name());
         let mut created = std::fs::symlink_metadata(&lock_path).is_err();
@@ -188,9 +201,14 @@ impl OutDir {
         let mut lock = open_lock(&lock_path, true).map_err(lock_io)?;
         let mut attempts = 1;
         loop {
-            let kind = lock.metadata().map_err(lock_io)?.file_type();
-            if !kind.is_file() {
-                return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&kind) });
+            let meta = lock.metadata().map_err(lock_io)?;
+            if !meta.file_type().is_file() {
+                return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&meta.file_type()) });
+            }
+            // another name of the same file (a hard link, e.g. from a `cp -al` backup): writing
+            // the pid would damage that file too
+            if meta.nlink() > 1 {
+                return Err(OutputError::HardLinked { path: lock_path, links: meta.nlink() });
             }
             if !try_flock(&lock, true).map_err(io)? {
                 return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.name().into(), pid: holder(&lock) });
@@ -225,18 +243,28 @@ impl OutDir {
             }
             return Err(refusal);
         }
-        // ours now: say who holds it (for the message a refused process prints)
+        Ok(OutDir { path: dir.to_path_buf(), lock, lock_path, created, made_dir })
+    }
+
+    /// Says who holds the folder: writes this process's pid into the lock (for the message a
+    /// refused claimant prints; until then it names the holder "unknown").
+    pub fn announce(&self) {
+        let mut lock = &self.lock;
         let _ = lock.set_len(0).and_then(|_| lock.write_all(format!("{}\n", std::process::id()).as_bytes()));
-        Ok(OutDir { path: dir.to_path_buf(), _lock: lock, lock_path, created })
     }
 
     /// Gives the claim up before the run has written anything (it was refused after the
-    /// claim, e.g. for an earlier run in the folder): a lock file this claim made goes too, so
-    /// the refused run leaves the folder as it found it.
+    /// claim, e.g. for an earlier run in the folder): a lock file this claim made goes too, and
+    /// the folder when this claim made it and it is empty, so the refused run leaves things
+    /// as it found them.
     pub fn abandon(self) {
         if self.created {
-            // removed while still held: no other claimant can hold this file meanwhile
+            // removed while still held; a claimant that opened it meanwhile sees that it is no
+            // longer the folder's lock (`still_at`) and tries again
             let _ = std::fs::remove_file(&self.lock_path);
+        }
+        if self.made_dir {
+            let _ = std::fs::remove_dir(&self.path);
         }
     }
 
@@ -251,7 +279,6 @@ impl OutDir {
 
 /// Whether `path` still names the file `file` is open on.
 fn still_at(file: &File, path: &Path) -> bool {
-    use std::os::unix::fs::MetadataExt;
     match (file.metadata(), std::fs::symlink_metadata(path)) {
         (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
         _ => false,
@@ -380,6 +407,9 @@ pub fn create_regular(path: &Path) -> Result<File, OutputError> {
     let meta = file.metadata().map_err(io)?;
     if !meta.file_type().is_file() {
         return Err(OutputError::NotRegular { path: path.to_path_buf(), kind: file_kind(&meta.file_type()) });
+    }
+    if meta.nlink() > 1 {
+        return Err(OutputError::HardLinked { path: path.to_path_buf(), links: meta.nlink() });
     }
     file.set_len(0).map_err(io)?;
     Ok(file)
@@ -615,6 +645,35 @@ mod tests {
         });
         assert!(claims.load(SeqCst) > 0, "no claim succeeded");
         assert_eq!(most.load(SeqCst), 1, "two claimants held the folder at once ({} claims)", claims.load(SeqCst));
+    }
+
+    #[test]
+    fn a_hard_linked_lock_or_output_is_refused_and_the_other_file_kept() {
+        let d = scratch("hardlink");
+        let other = scratch("hardlink-other");
+        let elsewhere = other.join("precious.txt");
+        std::fs::write(&elsewhere, "keep\n").unwrap();
+        std::fs::hard_link(&elsewhere, d.join(".rehearse.lock")).unwrap();
+        let e = OutDir::claim("--out", &d, Role::Rehearse).unwrap_err().to_string();
+        assert!(e.contains(".rehearse.lock") && e.contains("hard links"), "{e}");
+        std::fs::hard_link(&elsewhere, d.join("plant.csv")).unwrap();
+        let e = create_regular(&d.join("plant.csv")).unwrap_err().to_string();
+        assert!(e.contains("plant.csv") && e.contains("hard links"), "{e}");
+        assert_eq!(std::fs::read_to_string(&elsewhere).unwrap(), "keep\n");
+    }
+
+    #[test]
+    fn an_unannounced_claim_leaves_an_earlier_lock_as_it_was_until_announced() {
+        let d = scratch("unannounced");
+        std::fs::write(d.join(".rehearse.lock"), "12345\n").unwrap();
+        let claim = OutDir::claim_unannounced("--out", &d, Role::Rehearse).unwrap();
+        let e = OutDir::claim("--out", &d, Role::Rehearse).unwrap_err().to_string();
+        assert!(e.contains("in use by a live rehearse"), "{e}");
+        assert_eq!(std::fs::read_to_string(d.join(".rehearse.lock")).unwrap(), "12345\n");
+        claim.announce();
+        assert_eq!(std::fs::read_to_string(d.join(".rehearse.lock")).unwrap(), format!("{}\n", std::process::id()));
+        claim.abandon();
+        assert!(d.join(".rehearse.lock").exists(), "an earlier run's lock is not removed");
     }
 
     #[test]
