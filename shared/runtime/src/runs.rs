@@ -95,7 +95,17 @@ pub fn claim_new_run(root: &Path, keep: usize, role: Role) -> Result<(OutDir, Ve
         std::thread::sleep(Duration::from_millis(10));
     }
     let stamp = run_stamp(SystemTime::now());
-    let mut n = 1u32;
+    // after the newest run of the same second, never in a gap an old run's removal left: a
+    // name handed out again would sort before runs made after it, and --keep-runs would then
+    // remove the newer run
+    let mut n = std::fs::read_dir(root)
+        .map_err(io(root))?
+        .flatten()
+        .filter_map(|e| run_key(e.file_name().to_str()?))
+        .filter(|(s, _)| *s == stamp)
+        .map(|(_, n)| n + 1)
+        .max()
+        .unwrap_or(1);
     let dir = loop {
         let name = if n == 1 { stamp.clone() } else { format!("{stamp}-{n}") };
         let dir = root.join(name);
@@ -243,6 +253,20 @@ mod tests {
         // now old[1] is free; a and b are still claimed by this test
         assert_eq!(removed, vec![old[1].clone()]);
         assert!(a.path().is_dir() && b.path().is_dir(), "claimed runs are kept beyond the limit");
+    }
+
+    #[test]
+    fn a_new_run_sorts_after_every_earlier_one_though_pruning_freed_their_names() {
+        let dir = testkit::TempDir::new("names");
+        let root = dir.join("runs");
+        let mut last: Option<(String, u32)> = None;
+        for _ in 0..6 {
+            // keep 1: each claim removes the previous run, whose name is then free
+            let (claim, _) = claim_new_run(&root, 1, Role::Rehearse).unwrap();
+            let key = run_key(claim.path().file_name().unwrap().to_str().unwrap()).unwrap();
+            assert!(last.as_ref().is_none_or(|l| key > *l), "{key:?} after {last:?}");
+            last = Some(key);
+        }
     }
 
     #[test]
