@@ -484,6 +484,8 @@ fn start_and_supervise(s: &SetUp<'_>) -> Result<Ran, Fail> {
     let mut live = status::Live::new(vec![plant_dir.join("plant.csv"), plant_dir2.join("plant.csv")], s.steps as u64, cli.quiet);
     let (signalled, crash_report) = supervise(&mut procs, Duration::from_secs(30), crash, &mut live);
     let recording = recorder.map(record::Recorder::finish);
+    // a stop while the recorder was ending interrupted the rehearsal too
+    let signalled = signalled.or_else(|| runtime::signals::stop_requested().then(runtime::signals::stop_signal));
     Ok(Ran { procs, signalled, crash_report, recording, wall_s: started.elapsed().as_secs_f64() })
 }
 

@@ -36,7 +36,13 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
         }
         return Ok(claim);
     };
-    let claim = OutDir::claim("--out", dir, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
+    let claim = OutDir::claim_unannounced("--out", dir, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
+    if let Some(record) = &cli.record {
+        if let Err(e) = check_record_path(dir, record) {
+            claim.abandon();
+            return Err(bad(e));
+        }
+    }
     if let Some(found) = earlier_run(dir) {
         if !cli.replace {
             claim.abandon();
@@ -47,7 +53,48 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
         }
         remove_run(dir);
     }
+    // ours: only now is the pid written into the lock (a refused run leaves an earlier run's
+    // lock as it was)
+    claim.announce();
     Ok(claim)
+}
+
+/// A `--record` file inside the run's folder must sit directly in it and end in `.mcap`:
+/// anywhere else there it could be one of the run's own files (`plant/plant.csv`,
+/// `summary.json`, a figure), which the run and the recorder would write over each other.
+pub(crate) fn check_record_path(out: &Path, record: &Path) -> Result<(), String> {
+    let Some(rel) = inside(out, record) else { return Ok(()) };
+    let direct = rel.components().count() == 1;
+    let name = rel.to_str().unwrap_or("");
+    if direct && name.ends_with(".mcap") && !RUN_FILES.contains(&name) {
+        return Ok(());
+    }
+    Err(format!(
+        "--record {}: inside the run's folder {} where the run writes its own files; give a FILE.mcap directly in it or outside it",
+        record.display(),
+        out.display()
+    ))
+}
+
+/// `path` relative to the folder `dir` when it lies inside it: compared on canonical paths as
+/// far as `path` exists, the rest taken lexically (a `..` after a folder the run creates later
+/// is resolved as the kernel will then resolve it).
+fn inside(dir: &Path, path: &Path) -> Option<std::path::PathBuf> {
+    use std::path::{Component, PathBuf};
+    let dir = fs::canonicalize(dir).ok()?;
+    let abs = std::path::absolute(path).ok()?;
+    let parts: Vec<Component> = abs.components().collect();
+    let (mut full, known) = (1..=parts.len()).rev().find_map(|k| fs::canonicalize(parts[..k].iter().collect::<PathBuf>()).ok().map(|c| (c, k)))?;
+    for part in &parts[known..] {
+        match part {
+            Component::ParentDir => {
+                full.pop();
+            }
+            Component::CurDir => {}
+            other => full.push(other),
+        }
+    }
+    full.strip_prefix(&dir).ok().filter(|r| !r.as_os_str().is_empty()).map(|r| r.to_path_buf())
 }
 
 /// The first sign of an earlier run in `dir`, if any.
@@ -78,6 +125,23 @@ fn remove_run(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_recording_inside_the_run_folder_must_be_an_mcap_file_directly_in_it() {
+        let t = testkit::TempDir::new("record-path");
+        let dir = t.join("run");
+        fs::create_dir_all(dir.join("plant")).unwrap();
+        std::os::unix::fs::symlink(&dir, t.join("alias")).unwrap();
+        for ok in [t.join("loop.mcap"), dir.join("loop.mcap"), t.join("alias/x.mcap"), t.join("run/../other/plant/plant.csv")] {
+            assert_eq!(check_record_path(&dir, &ok), Ok(()), "{}", ok.display());
+        }
+        // (controller/ does not exist yet: the run makes it later)
+        let later = dir.join("controller/../trajectory.csv");
+        for refused in [dir.join("plant/plant.csv"), dir.join("trajectory.csv"), dir.join("summary.json"), dir.join("new/x.mcap"), t.join("alias/plant/plant.csv"), later, dir.join("xy.png")] {
+            let e = check_record_path(&dir, &refused).unwrap_err();
+            assert!(e.starts_with("--record ") && e.contains("inside the run's folder"), "{e}");
+        }
+    }
 
     #[test]
     fn an_earlier_run_is_recognised_and_replacing_it_keeps_foreign_files() {

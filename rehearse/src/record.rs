@@ -18,7 +18,8 @@ use crate::Fail;
 /// How long the recorder may take to subscribe, and to end after the loop.
 const READY_TIMEOUT: Duration = Duration::from_secs(20);
 const END_TIMEOUT: Duration = Duration::from_secs(5);
-/// How long a recorder stopped before it subscribed may take to end its empty file.
+/// How long a recorder may take to end its file after SIGTERM once the rehearsal is stopped
+/// (it takes well under a second).
 const STOP_GRACE: Duration = Duration::from_secs(1);
 
 pub struct Recorder {
@@ -61,9 +62,6 @@ fn end(proc: &mut Proc, grace: Duration) {
     }
 }
 
-fn status_code(p: &Proc) -> Value {
-    p.status.map_or(Value::Null, |s| s.code().map_or_else(|| json!(format!("signal {:?}", std::os::unix::process::ExitStatusExt::signal(&s))), |c| json!(c)))
-}
 
 impl Recorder {
     /// Starts the recorder and waits until it has subscribed. A recorder that cannot start
@@ -99,24 +97,27 @@ impl Recorder {
         Ok(Recorder { proc, file: spec.file.to_path_buf() })
     }
 
-    /// After the loop: waits for the recorder to end (SIGTERM after [`END_TIMEOUT`], or at
-    /// once when the rehearsal was stopped); returns the summary's `recording` object.
+    /// After the loop: waits for the recorder to end (SIGTERM after [`END_TIMEOUT`], SIGKILL
+    /// [`END_TIMEOUT`] x 2 later; or at once, and SIGKILL after [`STOP_GRACE`], when the
+    /// rehearsal is stopped); returns the summary's `recording` object.
     pub fn finish(mut self) -> Value {
         // A stopped rehearsal's run ended ABORTED, so the recorder's --exit-after-final never
         // comes: end it now. Every sample is published by now (the loop's processes are gone)
         // and a SIGTERM'd recorder keeps every sample published before the signal.
-        if !runtime::signals::stop_requested() {
-            let started = Instant::now();
-            while !exited(&mut self.proc) && started.elapsed() < END_TIMEOUT {
-                std::thread::sleep(Duration::from_millis(10));
-            }
+        // A stop while waiting cuts the wait short too.
+        let started = Instant::now();
+        while !runtime::signals::stop_requested() && !exited(&mut self.proc) && started.elapsed() < END_TIMEOUT {
+            std::thread::sleep(Duration::from_millis(10));
         }
         let termed = !exited(&mut self.proc);
         if termed {
-            end(&mut self.proc, 2 * END_TIMEOUT);
+            // asked to stop: a recorder that does not end within STOP_GRACE is killed, the
+            // rehearsal does not wait on it
+            let grace = if runtime::signals::stop_requested() { STOP_GRACE } else { 2 * END_TIMEOUT };
+            end(&mut self.proc, grace);
         }
         // ended by the launcher's SIGTERM (128 + 15), not by its own end racing the signal
-        let exit = status_code(&self.proc);
+        let exit = crate::exit_code_of(self.proc.status);
         let stopped_by_sigterm = termed && exit == json!(128 + libc::SIGTERM);
         json!({"file": self.file.display().to_string(), "exit": exit, "stopped_by_sigterm": stopped_by_sigterm})
     }

@@ -255,6 +255,59 @@ fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_ke
     assert_eq!(flags & (FINAL | ABORTED), FINAL | ABORTED, "the last recorded state is the aborted final one: flags {flags:#x}");
 }
 
+/// `rehearse --record` on one of the run's own files (inside `--out`, where the plant's CSV,
+/// the summary and the figures go) is bad input before anything starts: the run and the
+/// recorder would write over each other.
+#[test]
+fn a_recording_among_the_runs_own_files_is_refused_before_the_run() {
+    let dir = TempDir::new("recmine");
+    let out_dir = dir.join("run");
+    for inside in ["plant/plant.csv", "trajectory.csv", "summary.json", "sub/loop.mcap"] {
+        let mut c = command("rehearse");
+        c.args(["--no-plots", "--prefix", &unique_prefix("recmine"), "--out"]).arg(&out_dir).arg("--record").arg(out_dir.join(inside));
+        let t = Instant::now();
+        expect_exit(&format!("--record DIR/{inside}"), &run("rehearse", c), 2, &["--record", inside, "inside the run's folder"]);
+        assert!(t.elapsed() < Duration::from_secs(5), "refused only after {:?}", t.elapsed());
+        assert!(!out_dir.exists(), "{inside}: the refused run left its folder");
+    }
+}
+
+/// The pid of `parent`'s child process named `name` (from /proc/*/stat), if there is one.
+fn child_named(parent: i32, name: &str) -> Option<i32> {
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: i32 = e.file_name().to_str()?.parse().ok()?;
+        let stat = std::fs::read_to_string(e.path().join("stat")).ok()?;
+        // pid (comm) state ppid ...
+        let (comm, rest) = stat.split_once(" (")?.1.rsplit_once(") ")?;
+        let ppid: i32 = rest.split(' ').nth(1)?.parse().ok()?;
+        (ppid == parent && comm == name).then_some(pid)
+    })
+}
+
+/// A recorder that hangs (SIGSTOPped here) does not hold up a stopped rehearsal: Ctrl-C ends
+/// it within a second or two, the hung recorder killed and its exit given as a number.
+#[test]
+fn a_hung_recorder_does_not_hold_up_a_stopped_rehearsal() {
+    let dir = TempDir::new("rechung");
+    let prefix = unique_prefix("rechung");
+    let mut c = command("rehearse");
+    c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
+    let p = Proc::spawn("rehearse --record", c);
+    wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
+    let recorder = child_named(p.pid(), "recorder").expect("the recorder is a child of rehearse");
+    // SAFETY: kill on the recorder this test's rehearse started (still its child: it is running)
+    assert_eq!(unsafe { libc::kill(recorder, libc::SIGSTOP) }, 0);
+    p.signal(libc::SIGINT);
+    let signalled = Instant::now();
+    let out = p.finish();
+    let took = signalled.elapsed();
+    assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+    // 1 s of grace for the recorder, then SIGKILL; it used to be 10 s
+    assert!(took < Duration::from_secs(5), "rehearse took {took:?} to stop");
+    let r = &read_json(&dir.join("run/summary.json"))["recording"];
+    assert_eq!((r["exit"].as_u64(), r["stopped_by_sigterm"].as_bool()), (Some(128 + 9), Some(false)), "{r}");
+}
+
 /// Ctrl-C as a recorded rehearsal starts, whether the recorder has started, subscribed or
 /// not: the rehearsal exits 130 naming the stop, never 1 with a recorder that "did not
 /// subscribe"; and a recorder that ended on its own before the launcher looked is reported

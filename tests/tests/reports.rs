@@ -123,7 +123,7 @@ fn an_out_holding_an_earlier_run_is_refused_whole_unless_replace_is_given() {
     let out_dir = dir.join("run");
     let o = out_dir.to_str().unwrap();
     expect_success("first rehearse", &run("rehearse", rehearse(&["--out", o], &[])));
-    let files = ["summary.json", "timing.json", "trajectory.csv", "config.toml", "report.md", "plant/plant.csv", "controller/trajectory.csv"];
+    let files = ["summary.json", "timing.json", "trajectory.csv", "config.toml", "report.md", "plant/plant.csv", "controller/trajectory.csv", ".rehearse.lock"];
     let before: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(out_dir.join(f)).unwrap()).collect();
     std::fs::write(out_dir.join("notes.txt"), "the operator's own file").unwrap();
 
