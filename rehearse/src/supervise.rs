@@ -91,7 +91,8 @@ pub fn launch(l: &Launch<'_>) -> Result<Proc, Fail> {
     let Launch { role, instance, wrapper, program, args, out, service } = *l;
     fs::create_dir_all(out).map_err(|e| Fail::Failed(format!("--out {}: {e}", out.display())))?;
     let log_path = out.join("stderr.log");
-    let log = fs::File::create(&log_path).map_err(|e| Fail::Failed(format!("{}: {e}", log_path.display())))?;
+    // never through a link left at the name
+    let log = runtime::files::create_regular(&log_path).map_err(|e| Fail::Failed(e.to_string()))?;
     let log2 = log.try_clone().map_err(|e| Fail::Failed(format!("{}: {e}", log_path.display())))?;
     let mut cmd = match wrapper.split_first() {
         Some((w, rest)) => {

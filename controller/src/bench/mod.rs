@@ -732,8 +732,9 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         ipm_kernels_ns,
     };
     let text = shared::records::json_text(&report).map_err(|e| BenchError::Io { what: "bench.json".into(), source: e.into() })?;
-    std::fs::write(opts.out.join("bench.json"), text).map_err(BenchError::io("bench.json"))?;
-    std::fs::write(opts.out.join("bench.txt"), table_text(&report)).map_err(BenchError::io("bench.txt"))?;
+    // replaced, never written through a link someone left at the name
+    runtime::files::write_atomic(&opts.out.join("bench.json"), &text).map_err(BenchError::io("bench.json"))?;
+    runtime::files::write_atomic(&opts.out.join("bench.txt"), &table_text(&report)).map_err(BenchError::io("bench.txt"))?;
     Ok(report)
 }
 

@@ -102,6 +102,10 @@ const GREY: RGBColor = RGBColor(150, 150, 150);
 /// `points` are `(percentile fraction, us)` from a `.hgrm` file; those beyond what `n` samples
 /// support (p > 1 - 1/n) are drawn dashed grey; p = 1 has no place on the axis.
 pub fn percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f64)], n: u64, levels: &[Level]) -> Result<(), crate::PlotError> {
+    crate::placed(path, |path| draw_percentile_chart(path, title, name, points, n, levels))
+}
+
+fn draw_percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f64)], n: u64, levels: &[Level]) -> Result<(), crate::PlotError> {
     let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
@@ -181,6 +185,10 @@ pub fn percentile_chart(path: &Path, title: &str, name: &str, points: &[(f64, f6
 /// A histogram of `(value us, count)` in [`bin_count`] log-spaced bins, count on a log scale,
 /// values in a readable unit, with `levels` as labelled vertical lines.
 pub fn log_histogram(path: &Path, title: &str, name: &str, values: &[(f64, u64)], levels: &[Level]) -> Result<(), crate::PlotError> {
+    crate::placed(path, |path| draw_log_histogram(path, title, name, values, levels))
+}
+
+fn draw_log_histogram(path: &Path, title: &str, name: &str, values: &[(f64, u64)], levels: &[Level]) -> Result<(), crate::PlotError> {
     let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;

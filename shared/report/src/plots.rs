@@ -53,7 +53,11 @@ fn bounds(series: &[Series<'_>], log_y: bool, equal_aspect: bool) -> ((f64, f64)
 }
 
 /// Draws a line chart to a PNG file.
-pub fn line_chart(
+pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], log_y: bool, equal_aspect: bool) -> Result<(), crate::PlotError> {
+    crate::placed(path, |path| draw_line_chart(path, title, x_label, y_label, series, log_y, equal_aspect))
+}
+
+fn draw_line_chart(
     path: &Path,
     title: &str,
     x_label: &str,

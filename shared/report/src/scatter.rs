@@ -54,6 +54,10 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
 
 /// Draws the map to a PNG file; the colour bar's ends are the values' range.
 pub fn scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Result<(), crate::PlotError> {
+    crate::placed(path, |path| draw_scatter_map(path, spec, points))
+}
+
+fn draw_scatter_map(path: &Path, spec: &MapSpec<'_>, points: &[MapPoint]) -> Result<(), crate::PlotError> {
     let e = |x: &dyn std::fmt::Display| crate::PlotError::new(path, x);
     let root = BitMapBackend::new(path, (1000, 800)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;

@@ -659,6 +659,19 @@ mod tests {
         std::fs::hard_link(&elsewhere, d.join("plant.csv")).unwrap();
         let e = create_regular(&d.join("plant.csv")).unwrap_err().to_string();
         assert!(e.contains("plant.csv") && e.contains("hard links"), "{e}");
+        std::os::unix::fs::symlink(&elsewhere, d.join("controller.csv")).unwrap();
+        assert!(RowFile::create(&d.join("controller.csv"), "a,b").is_err(), "a CSV through a symbolic link");
+        // a whole-file output replaces the link itself
+        for (name, link) in [("summary.json", "hard"), ("timing.json", "symbolic")] {
+            if link == "hard" {
+                std::fs::hard_link(&elsewhere, d.join(name)).unwrap();
+            } else {
+                std::os::unix::fs::symlink(&elsewhere, d.join(name)).unwrap();
+            }
+            write_atomic(&d.join(name), "{}\n").unwrap();
+            assert_eq!(std::fs::read_to_string(d.join(name)).unwrap(), "{}\n");
+            assert!(std::fs::symlink_metadata(d.join(name)).unwrap().nlink() == 1, "{name}: a file of its own");
+        }
         assert_eq!(std::fs::read_to_string(&elsewhere).unwrap(), "keep\n");
     }
 
