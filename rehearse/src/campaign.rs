@@ -409,7 +409,7 @@ const CAMPAIGN_OPTIONS: [&str; 3] = ["--campaign", "--campaign-jobs", "--out"];
 /// `rehearse --campaign FILE`.
 pub fn command(file: &Path, jobs: Option<usize>, out: &Path) -> std::process::ExitCode {
     let result = (|| {
-        let mut args = std::env::args().skip(1);
+        let mut args = std::env::args_os().skip(1).map(|a| a.to_string_lossy().into_owned());
         while let Some(a) = args.next() {
             let name = a.split('=').next().unwrap_or_default().to_string();
             if !CAMPAIGN_OPTIONS.contains(&name.as_str()) {

@@ -204,6 +204,13 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     if let Some(p) = &cli.prefix {
         shared::contract::validate_prefix(p).map_err(|e| bad(format!("--prefix: {e}")))?;
     }
+    // paths go to the processes and bridges on their command lines and into JSON as text
+    let paths = [("--out", &cli.out), ("--out-root", &cli.runs.out_root), ("--record", &cli.record), ("--config", &cli.scenario.config), ("--iceoryx2-root", &cli.iceoryx2_root)];
+    for (option, path) in paths {
+        if let Some(p) = path.as_ref().filter(|p| p.to_str().is_none()) {
+            return Err(bad(format!("{option} {}: is not UTF-8; give a path in UTF-8", p.display())));
+        }
+    }
     if let Some(d) = cli.scenario.duration {
         range("--duration", d, 0.0, 1e9)?;
     }

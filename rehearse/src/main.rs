@@ -276,7 +276,7 @@ impl<'a> SetUp<'a> {
     fn new(cli: &'a Cli) -> Result<SetUp<'a>, Fail> {
         let config = resolve(cli)?;
         let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
-        let argv: Vec<String> = std::env::args().collect();
+        let argv: Vec<String> = std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect();
         let provenance = provenance::Provenance::collect(&format!("rehearse {}", env!("CARGO_PKG_VERSION")), &argv, std::time::SystemTime::now());
         let rt_check = runtime::rt::RtArgs { cpu: cli.plant_cpu, fifo_priority: cli.fifo_priority.map(|p| p.saturating_add(1).min(99)), mlockall: false, strict_rt: false };
         rt_check.validate().map_err(|e| bad(format!("plant {e}")))?;
@@ -406,7 +406,7 @@ fn start_and_supervise(s: &SetUp<'_>) -> Result<Ran, Fail> {
             prefix: &s.plant_prefix,
             config: &s.config_path,
             meta: vec![
-                format!("rehearse_command_line={}", std::env::args().collect::<Vec<_>>().join(" ")),
+                format!("rehearse_command_line={}", std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect::<Vec<_>>().join(" ")),
                 format!("plant_command_line={} {}", s.plant_bin.display(), with_out(&s.plant_args, plant_dir).join(" ")),
                 format!("controller_command_line={} {}", s.controller_bin.display(), with_out(&s.ctl_args, ctl_dir).join(" ")),
             ],
@@ -742,8 +742,13 @@ fn merged_timing(src: &Sources<'_>, problems: &mut Vec<String>) -> Map<String, V
         let (sum, dir) = if from == "plant" { (src.plant_sum, src.plant_dir) } else { (src.ctl_sum, src.ctl_dir) };
         timing.insert(name.into(), get(sum, name));
         for file in [format!("{name}.hist.txt"), format!("{name}.hgrm")] {
-            if let Err(e) = fs::copy(dir.join(&file), src.out.join(&file)) {
-                problems.push(format!("{}: {e}", dir.join(&file).display()));
+            // replaced whole, never written through a link at the name (fs::copy would)
+            let (from, to) = (dir.join(&file), src.out.join(&file));
+            let copied = runtime::files::read_bounded("--out", &from, runtime::files::MAX_TABLE_BYTES)
+                .map_err(|e| e.to_string())
+                .and_then(|text| runtime::files::write_atomic(&to, &text).map_err(|e| format!("{}: {e}", to.display())));
+            if let Err(e) = copied {
+                problems.push(e);
             }
         }
     }

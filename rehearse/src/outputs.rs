@@ -2,6 +2,7 @@
 //! `--replace`), else a new folder per run under `--out-root` (default `out/rehearse`).
 
 use std::fs;
+use std::os::unix::ffi::OsStrExt;
 use std::path::Path;
 
 use runtime::files::{OutDir, Role};
@@ -25,8 +26,16 @@ const RUN_EXTENSIONS: [&str; 3] = [".png", ".hist.txt", ".hgrm"];
 /// Claims this run's folder (see the module docs).
 pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
     cli.runs.validate().map_err(|e| bad(e.to_string()))?;
+    let root = cli.runs.out_root.clone().unwrap_or_else(|| DEFAULT_OUT_ROOT.into());
+    // before anything is made, pruned or claimed
+    if let Some(record) = &cli.record {
+        match &cli.out {
+            Some(dir) => check_record_path("--out", dir, record),
+            None => check_record_path("--out-root", &root, record),
+        }
+        .map_err(bad)?;
+    }
     let Some(dir) = &cli.out else {
-        let root = cli.runs.out_root.clone().unwrap_or_else(|| DEFAULT_OUT_ROOT.into());
         let (claim, removed) = claim_new_run(&root, cli.runs.keep_runs, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
         for r in &removed {
             eprintln!("rehearse: --keep-runs {}: removed the old run {}", cli.runs.keep_runs, r.display());
@@ -37,12 +46,6 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
         return Ok(claim);
     };
     let claim = OutDir::claim_unannounced("--out", dir, Role::Rehearse).map_err(|e| bad(e.to_string()))?;
-    if let Some(record) = &cli.record {
-        if let Err(e) = check_record_path(dir, record) {
-            claim.abandon();
-            return Err(bad(e));
-        }
-    }
     if let Some(found) = earlier_run(dir) {
         if !cli.replace {
             claim.abandon();
@@ -59,42 +62,69 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
     Ok(claim)
 }
 
-/// A `--record` file inside the run's folder must sit directly in it and end in `.mcap`:
-/// anywhere else there it could be one of the run's own files (`plant/plant.csv`,
-/// `summary.json`, a figure), which the run and the recorder would write over each other.
-pub(crate) fn check_record_path(out: &Path, record: &Path) -> Result<(), String> {
+/// A `--record` file inside the run's folder (`--out`) or the runs' root (`--out-root`) must
+/// sit directly in it and end in `.mcap`: anywhere else there it could be one of the run's own
+/// files (`plant/plant.csv`, `summary.json`, a figure; under a root, through `latest`), which
+/// the run and the recorder would write over each other.
+pub(crate) fn check_record_path(option: &str, out: &Path, record: &Path) -> Result<(), String> {
     let Some(rel) = inside(out, record) else { return Ok(()) };
     let direct = rel.components().count() == 1;
-    let name = rel.to_str().unwrap_or("");
-    if direct && name.ends_with(".mcap") && !RUN_FILES.contains(&name) {
+    let name = rel.as_os_str().as_bytes();
+    if direct && name.ends_with(b".mcap") && !RUN_FILES.iter().any(|f| f.as_bytes() == name) {
         return Ok(());
     }
     Err(format!(
-        "--record {}: inside the run's folder {} where the run writes its own files; give a FILE.mcap directly in it or outside it",
+        "--record {}: inside {option} {} where runs write their own files; give a FILE.mcap directly in it or outside it",
         record.display(),
         out.display()
     ))
 }
 
-/// `path` relative to the folder `dir` when it lies inside it: compared on canonical paths as
-/// far as `path` exists, the rest taken lexically (a `..` after a folder the run creates later
-/// is resolved as the kernel will then resolve it).
+/// `path` relative to the folder `dir` when it lies inside it, both resolved by [`resolve`].
 fn inside(dir: &Path, path: &Path) -> Option<std::path::PathBuf> {
+    let (dir, path) = (resolve(dir)?, resolve(path)?);
+    path.strip_prefix(&dir).ok().filter(|r| !r.as_os_str().is_empty()).map(|r| r.to_path_buf())
+}
+
+/// The absolute path the kernel will reach through `path`: every symbolic link followed, a
+/// dangling one too (a run may make its target later), `..` taken after the link before it;
+/// what does not exist yet is taken as written. None for a loop of links.
+fn resolve(path: &Path) -> Option<std::path::PathBuf> {
+    use std::ffi::OsString;
     use std::path::{Component, PathBuf};
-    let dir = fs::canonicalize(dir).ok()?;
-    let abs = std::path::absolute(path).ok()?;
-    let parts: Vec<Component> = abs.components().collect();
-    let (mut full, known) = (1..=parts.len()).rev().find_map(|k| fs::canonicalize(parts[..k].iter().collect::<PathBuf>()).ok().map(|c| (c, k)))?;
-    for part in &parts[known..] {
-        match part {
-            Component::ParentDir => {
-                full.pop();
+    fn push_parts(todo: &mut Vec<OsString>, p: &Path) {
+        for c in p.components().rev() {
+            match c {
+                Component::Normal(s) => todo.push(s.to_owned()),
+                Component::ParentDir => todo.push("..".into()),
+                Component::CurDir | Component::RootDir | Component::Prefix(_) => {}
             }
-            Component::CurDir => {}
-            other => full.push(other),
         }
     }
-    full.strip_prefix(&dir).ok().filter(|r| !r.as_os_str().is_empty()).map(|r| r.to_path_buf())
+    let mut todo = Vec::new();
+    push_parts(&mut todo, &std::path::absolute(path).ok()?);
+    let mut cur = PathBuf::from("/");
+    let mut links = 0;
+    while let Some(part) = todo.pop() {
+        if part == ".." {
+            cur.pop();
+            continue;
+        }
+        cur.push(&part);
+        if fs::symlink_metadata(&cur).is_ok_and(|m| m.file_type().is_symlink()) {
+            links += 1;
+            if links > 40 {
+                return None;
+            }
+            let target = fs::read_link(&cur).ok()?;
+            cur.pop();
+            if target.is_absolute() {
+                cur = PathBuf::from("/");
+            }
+            push_parts(&mut todo, &target);
+        }
+    }
+    Some(cur)
 }
 
 /// The first sign of an earlier run in `dir`, if any.
@@ -132,15 +162,36 @@ mod tests {
         let dir = t.join("run");
         fs::create_dir_all(dir.join("plant")).unwrap();
         std::os::unix::fs::symlink(&dir, t.join("alias")).unwrap();
-        for ok in [t.join("loop.mcap"), dir.join("loop.mcap"), t.join("alias/x.mcap"), t.join("run/../other/plant/plant.csv")] {
-            assert_eq!(check_record_path(&dir, &ok), Ok(()), "{}", ok.display());
+        // dangling now, the run's own folder once the run has made it
+        std::os::unix::fs::symlink(dir.join("controller"), t.join("later")).unwrap();
+        std::os::unix::fs::symlink(t.join("loop2"), t.join("loop1")).unwrap();
+        std::os::unix::fs::symlink(t.join("loop1"), t.join("loop2")).unwrap();
+        let odd = std::ffi::OsStr::from_bytes(b"\xffrun.mcap");
+        for ok in [t.join("loop.mcap"), dir.join("loop.mcap"), t.join("alias/x.mcap"), t.join("run/../other/plant/plant.csv"), dir.join(odd)] {
+            assert_eq!(check_record_path("--out", &dir, &ok), Ok(()), "{}", ok.display());
         }
-        // (controller/ does not exist yet: the run makes it later)
-        let later = dir.join("controller/../trajectory.csv");
-        for refused in [dir.join("plant/plant.csv"), dir.join("trajectory.csv"), dir.join("summary.json"), dir.join("new/x.mcap"), t.join("alias/plant/plant.csv"), later, dir.join("xy.png")] {
-            let e = check_record_path(&dir, &refused).unwrap_err();
-            assert!(e.starts_with("--record ") && e.contains("inside the run's folder"), "{e}");
+        let refused = [
+            dir.join("plant/plant.csv"),
+            dir.join("trajectory.csv"),
+            dir.join("summary.json"),
+            dir.join("new/x.mcap"),
+            t.join("alias/plant/plant.csv"),
+            dir.join("controller/../trajectory.csv"),
+            t.join("later/trajectory.csv"),
+            dir.join("xy.png"),
+        ];
+        for r in refused {
+            let e = check_record_path("--out", &dir, &r).unwrap_err();
+            assert!(e.starts_with("--record ") && e.contains("inside --out"), "{e}");
         }
+        // a loop of links is not inside: the recorder's own open then fails on it
+        assert_eq!(check_record_path("--out", &dir, &t.join("loop1/x.csv")), Ok(()));
+        // under a root: also through `latest`, which will point at the new run
+        let root = t.join("runs");
+        fs::create_dir_all(root.join("20260101T000000Z")).unwrap();
+        std::os::unix::fs::symlink("20260101T000000Z", root.join("latest")).unwrap();
+        assert!(check_record_path("--out-root", &root, &root.join("latest/plant/plant.csv")).unwrap_err().contains("inside --out-root"));
+        assert_eq!(check_record_path("--out-root", &root, &root.join("all.mcap")), Ok(()));
     }
 
     #[test]

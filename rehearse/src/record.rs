@@ -49,11 +49,17 @@ fn exited(proc: &mut Proc) -> bool {
     proc.status.is_some()
 }
 
-/// Ends the recorder: SIGTERM (it finishes its file), up to `grace` to exit, then SIGKILL.
+/// Ends the recorder: SIGTERM (it finishes its file), up to `grace` to exit (at most
+/// [`STOP_GRACE`] from a stop of the rehearsal), then SIGKILL.
 fn end(proc: &mut Proc, grace: Duration) {
     signal(proc, libc::SIGTERM);
-    let asked = Instant::now();
-    while !exited(proc) && asked.elapsed() < grace {
+    let mut give_up = Instant::now() + grace;
+    let mut stop_seen = false;
+    while !exited(proc) && Instant::now() < give_up {
+        if !stop_seen && runtime::signals::stop_requested() {
+            stop_seen = true;
+            give_up = give_up.min(Instant::now() + STOP_GRACE);
+        }
         std::thread::sleep(Duration::from_millis(10));
     }
     if !exited(proc) {
@@ -111,10 +117,9 @@ impl Recorder {
         }
         let termed = !exited(&mut self.proc);
         if termed {
-            // asked to stop: a recorder that does not end within STOP_GRACE is killed, the
+            // once stopped, a recorder that does not end within STOP_GRACE is killed: the
             // rehearsal does not wait on it
-            let grace = if runtime::signals::stop_requested() { STOP_GRACE } else { 2 * END_TIMEOUT };
-            end(&mut self.proc, grace);
+            end(&mut self.proc, 2 * END_TIMEOUT);
         }
         // ended by the launcher's SIGTERM (128 + 15), not by its own end racing the signal
         let exit = crate::exit_code_of(self.proc.status);

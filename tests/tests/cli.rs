@@ -167,6 +167,21 @@ fn rehearse_refuses_what_it_would_forward_before_it_starts_a_process() {
             assert!(!out.join(role).exists(), "rehearse {args:?} started the {role}");
         }
     }
+    // a path that is not UTF-8 cannot be passed on to the processes as text
+    use std::os::unix::ffi::OsStrExt;
+    let odd = dir.join(std::ffi::OsStr::from_bytes(b"\xfe.mcap"));
+    for option in ["--record", "--config", "--out"] {
+        let mut c = command("rehearse");
+        c.args(["--prefix", &unique_prefix("cli")]);
+        if option != "--out" {
+            c.arg("--out").arg(&out);
+        }
+        c.arg(option).arg(&odd);
+        let o = c.output().unwrap();
+        expect_exit(&format!("rehearse {option} <not UTF-8>"), &o, 2, &[option, "not UTF-8"]);
+        assert_eq!(snapshot(&out), before, "rehearse {option} <not UTF-8> touched --out");
+        assert!(!odd.exists(), "{option}: something was made at the path");
+    }
 }
 
 #[test]

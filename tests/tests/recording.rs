@@ -266,10 +266,24 @@ fn a_recording_among_the_runs_own_files_is_refused_before_the_run() {
         let mut c = command("rehearse");
         c.args(["--no-plots", "--prefix", &unique_prefix("recmine"), "--out"]).arg(&out_dir).arg("--record").arg(out_dir.join(inside));
         let t = Instant::now();
-        expect_exit(&format!("--record DIR/{inside}"), &run("rehearse", c), 2, &["--record", inside, "inside the run's folder"]);
+        expect_exit(&format!("--record DIR/{inside}"), &run("rehearse", c), 2, &["--record", inside, "inside --out"]);
         assert!(t.elapsed() < Duration::from_secs(5), "refused only after {:?}", t.elapsed());
         assert!(!out_dir.exists(), "{inside}: the refused run left its folder");
     }
+    // under --out-root, through `latest` (it would point at the new run): refused before a
+    // folder is made or an old run pruned
+    let root = dir.join("runs");
+    for old in ["20260101T000000Z", "20260101T000001Z"] {
+        std::fs::create_dir_all(root.join(old)).unwrap();
+        std::fs::write(root.join(old).join(".rehearse.lock"), "").unwrap();
+    }
+    std::os::unix::fs::symlink("20260101T000001Z", root.join("latest")).unwrap();
+    let mut c = command("rehearse");
+    c.args(["--no-plots", "--prefix", &unique_prefix("recmine"), "--keep-runs", "1", "--out-root"]).arg(&root).arg("--record").arg(root.join("latest/plant/plant.csv"));
+    expect_exit("--record ROOT/latest/plant/plant.csv", &run("rehearse", c), 2, &["--record", "inside --out-root"]);
+    let mut left: Vec<String> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    left.sort();
+    assert_eq!(left, ["20260101T000000Z", "20260101T000001Z", "latest"], "the refused run made or pruned a run folder");
 }
 
 /// The pid of `parent`'s child process named `name` (from /proc/*/stat), if there is one.
@@ -306,6 +320,31 @@ fn a_hung_recorder_does_not_hold_up_a_stopped_rehearsal() {
     assert!(took < Duration::from_secs(5), "rehearse took {took:?} to stop");
     let r = &read_json(&dir.join("run/summary.json"))["recording"];
     assert_eq!((r["exit"].as_u64(), r["stopped_by_sigterm"].as_bool()), (Some(128 + 9), Some(false)), "{r}");
+}
+
+/// A stop that comes while the launcher is already ending a hung recorder (SIGTERM sent 5 s
+/// after the loop, SIGKILL due 10 s later) cuts that wait to a second too.
+#[test]
+fn a_stop_while_a_hung_recorder_is_being_ended_does_not_wait_out_its_grace() {
+    let dir = TempDir::new("rechung2");
+    let prefix = unique_prefix("rechung2");
+    let mut c = command("rehearse");
+    c.args(["--no-plots", "--solver", "ipm", "--duration", "2", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
+    let p = Proc::spawn("rehearse --record", c);
+    wait_for_file(&dir.join("run/recorder/ready"), Duration::from_secs(120));
+    let recorder = child_named(p.pid(), "recorder").expect("the recorder is a child of rehearse");
+    // SAFETY: kill on the recorder this test's rehearse started
+    assert_eq!(unsafe { libc::kill(recorder, libc::SIGSTOP) }, 0);
+    wait_for_file(&dir.join("run/controller/summary.json"), Duration::from_secs(120));
+    // past the 5 s the launcher gives a recorder to end on its own: it has sent SIGTERM
+    std::thread::sleep(Duration::from_millis(6500));
+    p.signal(libc::SIGTERM);
+    let signalled = Instant::now();
+    let out = p.finish();
+    let took = signalled.elapsed();
+    assert_eq!(out.status.code(), Some(143), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(took < Duration::from_secs(5), "rehearse took {took:?} to stop (the grace left was about 8.5 s)");
+    assert_eq!(read_json(&dir.join("run/summary.json"))["recording"]["exit"].as_u64(), Some(128 + 9));
 }
 
 /// Ctrl-C as a recorded rehearsal starts, whether the recorder has started, subscribed or

@@ -103,7 +103,7 @@ pub fn claim_new_run(root: &Path, keep: usize, role: Role) -> Result<(OutDir, Ve
         .flatten()
         .filter_map(|e| run_key(e.file_name().to_str()?))
         .filter(|(s, _)| *s == stamp)
-        .map(|(_, n)| n + 1)
+        .map(|(_, n)| n.saturating_add(1))
         .max()
         .unwrap_or(1);
     let dir = loop {
