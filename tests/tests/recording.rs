@@ -83,6 +83,17 @@ fn rehearse_cmd(out: &Path, prefix: &str, extra: &[&str]) -> Command {
     c
 }
 
+/// `rehearse --record DIR/loop.mcap --out DIR/run` with `args`, started: its folder (with the
+/// run's prefix) and the process.
+fn recorded_rehearsal(tag: &str, args: &[&str]) -> (TempDir, String, Proc) {
+    let dir = TempDir::new(tag);
+    let prefix = unique_prefix(tag);
+    let mut c = command("rehearse");
+    c.args(["--no-plots", "--prefix", &prefix]).args(args).arg("--out").arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
+    let p = Proc::spawn("rehearse --record", c);
+    (dir, prefix, p)
+}
+
 /// The recorder on `prefix`, started and subscribed (its ready file exists).
 fn start_recorder(dir: &Path, prefix: &str, args: &[&str]) -> Proc {
     // one per recorder: the file's creation is the signal (several recorders share a prefix)
@@ -227,13 +238,9 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
 #[test]
 fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_kept() {
     use shared::contract::state_flags::{ABORTED, FINAL};
-    let dir = TempDir::new("recint");
-    let prefix = unique_prefix("recint");
-    let file = dir.join("loop.mcap");
-    let mut c = command("rehearse");
     // clarabel, 200 steps of about 90 ms: far longer than the test waits
-    c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(&file);
-    let p = Proc::spawn("rehearse --record", c);
+    let (dir, prefix, p) = recorded_rehearsal("recint", &["--solver", "clarabel"]);
+    let file = dir.join("loop.mcap");
     // the loop runs: a few answered steps
     wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
     p.signal(libc::SIGINT);
@@ -302,11 +309,7 @@ fn child_named(parent: i32, name: &str) -> Option<i32> {
 /// it within a second or two, the hung recorder killed and its exit given as a number.
 #[test]
 fn a_hung_recorder_does_not_hold_up_a_stopped_rehearsal() {
-    let dir = TempDir::new("rechung");
-    let prefix = unique_prefix("rechung");
-    let mut c = command("rehearse");
-    c.args(["--no-plots", "--solver", "clarabel", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
-    let p = Proc::spawn("rehearse --record", c);
+    let (dir, _, p) = recorded_rehearsal("rechung", &["--solver", "clarabel"]);
     wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
     let recorder = child_named(p.pid(), "recorder").expect("the recorder is a child of rehearse");
     // SAFETY: kill on the recorder this test's rehearse started (still its child: it is running)
@@ -326,11 +329,7 @@ fn a_hung_recorder_does_not_hold_up_a_stopped_rehearsal() {
 /// after the loop, SIGKILL due 10 s later) cuts that wait to a second too.
 #[test]
 fn a_stop_while_a_hung_recorder_is_being_ended_does_not_wait_out_its_grace() {
-    let dir = TempDir::new("rechung2");
-    let prefix = unique_prefix("rechung2");
-    let mut c = command("rehearse");
-    c.args(["--no-plots", "--solver", "ipm", "--duration", "2", "--prefix", &prefix, "--out"]).arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
-    let p = Proc::spawn("rehearse --record", c);
+    let (dir, _, p) = recorded_rehearsal("rechung2", &["--solver", "ipm", "--duration", "2"]);
     wait_for_file(&dir.join("run/recorder/ready"), Duration::from_secs(120));
     let recorder = child_named(p.pid(), "recorder").expect("the recorder is a child of rehearse");
     // SAFETY: kill on the recorder this test's rehearse started
@@ -354,11 +353,8 @@ fn a_stop_while_a_hung_recorder_is_being_ended_does_not_wait_out_its_grace() {
 #[test]
 fn ctrl_c_at_a_recorded_rehearsals_start_or_end_is_a_stop_and_says_what_the_recorder_did() {
     let start_of = |tag: &str, args: &[&str]| {
-        let dir = TempDir::new(tag);
-        let prefix = unique_prefix(tag);
-        let mut c = command("rehearse");
-        c.args(["--no-plots", "--prefix", &prefix]).args(args).arg("--out").arg(dir.join("run")).arg("--record").arg(dir.join("loop.mcap"));
-        (dir, Proc::spawn("rehearse --record", c))
+        let (dir, _, p) = recorded_rehearsal(tag, args);
+        (dir, p)
     };
     let wait_for = |path: &Path| wait_for_file(path, Duration::from_secs(120));
     // at the start: once the rehearsal holds its folder (its handler is installed by then)
