@@ -83,6 +83,14 @@ fn rehearse_cmd(out: &Path, prefix: &str, extra: &[&str]) -> Command {
     c
 }
 
+/// Sends `sig` to `p` and waits for it: its output and how long it took to end.
+fn stop_and_time(p: Proc, sig: i32) -> (std::process::Output, Duration) {
+    p.signal(sig);
+    let signalled = Instant::now();
+    let out = p.finish();
+    (out, signalled.elapsed())
+}
+
 /// `rehearse --record DIR/loop.mcap --out DIR/run` with `args`, started: its folder (with the
 /// run's prefix) and the process.
 fn recorded_rehearsal(tag: &str, args: &[&str]) -> (TempDir, String, Proc) {
@@ -243,10 +251,7 @@ fn ctrl_c_to_a_recorded_rehearsal_stops_the_recorder_at_once_with_every_state_ke
     let file = dir.join("loop.mcap");
     // the loop runs: a few answered steps
     wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
-    p.signal(libc::SIGINT);
-    let signalled = Instant::now();
-    let out = p.finish();
-    let took = signalled.elapsed();
+    let (out, took) = stop_and_time(p, libc::SIGINT);
     assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
     // the stop takes a fraction of a second; 4 s is generous and still below the 5 s the
     // launcher gives a recorder that is ending on its own
@@ -314,10 +319,7 @@ fn a_hung_recorder_does_not_hold_up_a_stopped_rehearsal() {
     let recorder = child_named(p.pid(), "recorder").expect("the recorder is a child of rehearse");
     // SAFETY: kill on the recorder this test's rehearse started (still its child: it is running)
     assert_eq!(unsafe { libc::kill(recorder, libc::SIGSTOP) }, 0);
-    p.signal(libc::SIGINT);
-    let signalled = Instant::now();
-    let out = p.finish();
-    let took = signalled.elapsed();
+    let (out, took) = stop_and_time(p, libc::SIGINT);
     assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
     // 1 s of grace for the recorder, then SIGKILL; it used to be 10 s
     assert!(took < Duration::from_secs(5), "rehearse took {took:?} to stop");
@@ -337,10 +339,7 @@ fn a_stop_while_a_hung_recorder_is_being_ended_does_not_wait_out_its_grace() {
     wait_for_file(&dir.join("run/controller/summary.json"), Duration::from_secs(120));
     // past the 5 s the launcher gives a recorder to end on its own: it has sent SIGTERM
     std::thread::sleep(Duration::from_millis(6500));
-    p.signal(libc::SIGTERM);
-    let signalled = Instant::now();
-    let out = p.finish();
-    let took = signalled.elapsed();
+    let (out, took) = stop_and_time(p, libc::SIGTERM);
     assert_eq!(out.status.code(), Some(143), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(took < Duration::from_secs(5), "rehearse took {took:?} to stop (the grace left was about 8.5 s)");
     assert_eq!(read_json(&dir.join("run/summary.json"))["recording"]["exit"].as_u64(), Some(128 + 9));
