@@ -64,7 +64,7 @@ impl OfflineError {
     pub fn exit_code(&self) -> u8 {
         use runtime::files::OutputError;
         match self {
-            OfflineError::OutDir(_) | OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. }) => 2,
+            OfflineError::OutDir(_) | OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. } | OutputError::HardLinked { .. }) => 2,
             _ => 1,
         }
     }
@@ -235,7 +235,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
         // a case folder is an output folder too: not a link, not a live run's
         if let Ok(md) = fs::symlink_metadata(&dir) {
             if !md.is_dir() {
-                return Err(runtime::files::OutputError::NotRegular { path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
+                return Err(runtime::files::OutputError::NotRegular { option: "--out", path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
             }
         }
         let _case_claim = runtime::files::OutDir::claim("--out", &dir, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;

@@ -260,7 +260,8 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
         }
         config.ipc.root_dir = Some(r.to_string());
     }
-    if let Some(file) = cli.record.as_ref().filter(|f| f.exists()) {
+    // a link there, even a dangling one, counts: the recorder refuses it
+    if let Some(file) = cli.record.as_ref().filter(|f| std::fs::symlink_metadata(f).is_ok()) {
         // the recorder never overwrites; refused here rather than by the recorder once started
         return Err(bad(format!("--record: {} exists (a recording is never overwritten)", file.display())));
     }

@@ -64,32 +64,66 @@ pub(crate) fn claim(cli: &Cli) -> Result<OutDir, Fail> {
 
 /// A `--record` file inside the run's folder (`--out`) or the runs' root (`--out-root`) must
 /// sit directly in it and end in `.mcap`: anywhere else there it could be one of the run's own
-/// files (`plant/plant.csv`, `summary.json`, a figure; under a root, through `latest`), which
-/// the run and the recorder would write over each other.
+/// files (`plant/plant.csv`, `summary.json`, a figure; under a root, through `latest`, which
+/// will point at the new run), which the run and the recorder would write over each other. Nor
+/// may it be that folder or one above it, or lie in a folder that does not exist.
 pub(crate) fn check_record_path(option: &str, out: &Path, record: &Path) -> Result<(), String> {
-    let Some(rel) = inside(out, record) else { return Ok(()) };
-    let direct = rel.components().count() == 1;
-    let name = rel.as_os_str().as_bytes();
-    if direct && name.ends_with(b".mcap") && !RUN_FILES.iter().any(|f| f.as_bytes() == name) {
+    let refuse = |why: &str| Err(format!("--record {}: {why}", record.display()));
+    let place = format!("{option} {}", out.display());
+    let (Some(out_at), Some(record_at)) = (resolve(out), resolve(record)) else { return Ok(()) };
+    if within(&out_at, &record_at).is_some() {
+        return refuse(&format!("is {place} or a folder above it"));
+    }
+    let latest = (option == "--out-root").then(|| out_at.join("latest"));
+    let rel = match through_latest(record, latest.as_deref()) {
+        true => return refuse(&format!("goes through {}, which will be the new run's folder", out_at.join("latest").display())),
+        false => within(&record_at, &out_at),
+    };
+    if let Some(rel) = rel {
+        let name = rel.as_os_str().as_bytes();
+        let direct = rel.components().count() == 1;
+        if !(direct && name.ends_with(b".mcap") && !RUN_FILES.iter().any(|f| f.as_bytes() == name)) {
+            return refuse(&format!("inside {place} where runs write their own files; give a FILE.mcap directly in it or outside it"));
+        }
         return Ok(());
     }
-    Err(format!(
-        "--record {}: inside {option} {} where runs write their own files; give a FILE.mcap directly in it or outside it",
-        record.display(),
-        out.display()
-    ))
+    // outside the run's folder: its folder must be there (the recorder makes only the file)
+    match record_at.parent() {
+        Some(parent) if !parent.is_dir() => refuse(&format!("{} is not a folder that exists", parent.display())),
+        _ => Ok(()),
+    }
 }
 
-/// `path` relative to the folder `dir` when it lies inside it, both resolved by [`resolve`].
-fn inside(dir: &Path, path: &Path) -> Option<std::path::PathBuf> {
-    let (dir, path) = (resolve(dir)?, resolve(path)?);
-    path.strip_prefix(&dir).ok().filter(|r| !r.as_os_str().is_empty()).map(|r| r.to_path_buf())
+/// `path` relative to the folder `dir` when it lies inside it (or is it: then empty). Both are
+/// resolved paths; an ancestor of `path` that is `dir` by device and inode counts too, so a
+/// bind mount of `dir` is inside it.
+fn within(path: &Path, dir: &Path) -> Option<std::path::PathBuf> {
+    use std::os::unix::fs::MetadataExt;
+    if let Ok(rel) = path.strip_prefix(dir) {
+        return Some(rel.to_path_buf());
+    }
+    let id = fs::metadata(dir).ok().map(|m| (m.dev(), m.ino()))?;
+    path.ancestors().find(|a| fs::metadata(a).is_ok_and(|m| (m.dev(), m.ino()) == id)).and_then(|a| path.strip_prefix(a).ok()).map(|r| r.to_path_buf())
+}
+
+/// Whether resolving `path` passes through `latest` (the root's link to the newest run: it is
+/// re-pointed at the new run before the recorder starts, wherever it points now).
+fn through_latest(path: &Path, latest: Option<&Path>) -> bool {
+    let Some(latest) = latest else { return false };
+    let mut seen = false;
+    resolve_with(path, &mut |at| seen |= at == latest);
+    seen
 }
 
 /// The absolute path the kernel will reach through `path`: every symbolic link followed, a
 /// dangling one too (a run may make its target later), `..` taken after the link before it;
 /// what does not exist yet is taken as written. None for a loop of links.
 fn resolve(path: &Path) -> Option<std::path::PathBuf> {
+    resolve_with(path, &mut |_| {})
+}
+
+/// [`resolve`], calling `visit` with every path it passes through.
+fn resolve_with(path: &Path, visit: &mut dyn FnMut(&Path)) -> Option<std::path::PathBuf> {
     use std::ffi::OsString;
     use std::path::{Component, PathBuf};
     fn push_parts(todo: &mut Vec<OsString>, p: &Path) {
@@ -111,6 +145,7 @@ fn resolve(path: &Path) -> Option<std::path::PathBuf> {
             continue;
         }
         cur.push(&part);
+        visit(&cur);
         if fs::symlink_metadata(&cur).is_ok_and(|m| m.file_type().is_symlink()) {
             links += 1;
             if links > 40 {
@@ -161,6 +196,7 @@ mod tests {
         let t = testkit::TempDir::new("record-path");
         let dir = t.join("run");
         fs::create_dir_all(dir.join("plant")).unwrap();
+        fs::create_dir_all(t.join("other/plant")).unwrap();
         std::os::unix::fs::symlink(&dir, t.join("alias")).unwrap();
         // dangling now, the run's own folder once the run has made it
         std::os::unix::fs::symlink(dir.join("controller"), t.join("later")).unwrap();
@@ -184,14 +220,55 @@ mod tests {
             let e = check_record_path("--out", &dir, &r).unwrap_err();
             assert!(e.starts_with("--record ") && e.contains("inside --out"), "{e}");
         }
+        // the folder itself, one above it, a file in a folder that is not there
+        for (r, why) in [(dir.clone(), "or a folder above it"), (t.path().to_path_buf(), "or a folder above it"), (t.join("nowhere/x.mcap"), "not a folder that exists")] {
+            let e = check_record_path("--out", &dir, &r).unwrap_err();
+            assert!(e.contains(why), "{e}");
+        }
         // a loop of links is not inside: the recorder's own open then fails on it
         assert_eq!(check_record_path("--out", &dir, &t.join("loop1/x.csv")), Ok(()));
-        // under a root: also through `latest`, which will point at the new run
+        // under a root: through `latest`, which will point at the new run, wherever it points
+        // now (here: outside the root)
         let root = t.join("runs");
         fs::create_dir_all(root.join("20260101T000000Z")).unwrap();
-        std::os::unix::fs::symlink("20260101T000000Z", root.join("latest")).unwrap();
-        assert!(check_record_path("--out-root", &root, &root.join("latest/plant/plant.csv")).unwrap_err().contains("inside --out-root"));
+        fs::create_dir_all(t.join("elsewhere/plant")).unwrap();
+        std::os::unix::fs::symlink(t.join("elsewhere"), root.join("latest")).unwrap();
+        for r in [root.join("latest/plant/plant.csv"), t.join("alias/../runs/latest/summary.json")] {
+            assert!(check_record_path("--out-root", &root, &r).unwrap_err().contains("new run's folder"), "{}", r.display());
+        }
+        assert!(check_record_path("--out-root", &root, &root.join("20260101T000000Z/plant/plant.csv")).unwrap_err().contains("inside --out-root"));
         assert_eq!(check_record_path("--out-root", &root, &root.join("all.mcap")), Ok(()));
+    }
+
+    /// A bind mount of the run's folder is the folder (same device and inode), whatever its
+    /// path says. Needs the right to mount (root, as the two-host tests): without it, it says
+    /// so and checks nothing.
+    #[test]
+    fn a_recording_through_a_bind_mount_of_the_run_folder_is_inside_it() {
+        use std::ffi::CString;
+        use std::os::unix::ffi::OsStrExt;
+        let t = testkit::TempDir::new("record-bind");
+        let (dir, mnt) = (t.join("run"), t.join("mnt"));
+        fs::create_dir_all(&dir).unwrap();
+        fs::create_dir_all(&mnt).unwrap();
+        let c = |p: &Path| CString::new(p.as_os_str().as_bytes()).unwrap();
+        let (src, dst) = (c(&dir), c(&mnt));
+        // SAFETY: mount(2) with valid NUL-terminated paths and no data
+        if unsafe { libc::mount(src.as_ptr(), dst.as_ptr(), std::ptr::null(), libc::MS_BIND, std::ptr::null()) } != 0 {
+            eprintln!("not checked: cannot bind-mount here ({})", std::io::Error::last_os_error());
+            return;
+        }
+        struct Unmount(CString);
+        impl Drop for Unmount {
+            fn drop(&mut self) {
+                // SAFETY: umount2(2) of the mount this test made
+                unsafe { libc::umount2(self.0.as_ptr(), libc::MNT_DETACH) };
+            }
+        }
+        let _unmount = Unmount(dst);
+        let e = check_record_path("--out", &dir, &mnt.join("summary.json")).unwrap_err();
+        assert!(e.contains("inside --out"), "{e}");
+        assert_eq!(check_record_path("--out", &dir, &mnt.join("loop.mcap")), Ok(()));
     }
 
     #[test]

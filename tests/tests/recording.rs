@@ -292,7 +292,7 @@ fn a_recording_among_the_runs_own_files_is_refused_before_the_run() {
     std::os::unix::fs::symlink("20260101T000001Z", root.join("latest")).unwrap();
     let mut c = command("rehearse");
     c.args(["--no-plots", "--prefix", &unique_prefix("recmine"), "--keep-runs", "1", "--out-root"]).arg(&root).arg("--record").arg(root.join("latest/plant/plant.csv"));
-    expect_exit("--record ROOT/latest/plant/plant.csv", &run("rehearse", c), 2, &["--record", "inside --out-root"]);
+    expect_exit("--record ROOT/latest/plant/plant.csv", &run("rehearse", c), 2, &["--record", "latest", "the new run's folder"]);
     let mut left: Vec<String> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
     left.sort();
     assert_eq!(left, ["20260101T000000Z", "20260101T000001Z", "latest"], "the refused run made or pruned a run folder");
@@ -619,8 +619,12 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
     assert_eq!(std::fs::read_to_string(&exists).unwrap(), "keep me", "an existing file is never touched");
     assert_eq!(std::fs::read_to_string(&precious).unwrap(), "precious", "nor one a link points at");
     assert!(!dir.join("elsewhere.mcap").exists(), "nor is a dangling link's target created");
-    // rehearse --record with an unwritable file fails before the loop starts, naming it
+    // rehearse --record in a folder that is not there is bad input before anything is made;
+    // one the recorder cannot write (/proc) fails before the loop starts; both name the file
     let out = run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--record", "/nonexistent-dir/x.mcap"]));
-    expect_exit("rehearse --record unwritable", &out, 1, &["/nonexistent-dir/x.mcap"]);
+    expect_exit("rehearse --record in a missing folder", &out, 2, &["/nonexistent-dir/x.mcap", "not a folder"]);
+    assert!(!dir.join("run").exists(), "the run's folder was made");
+    let out = run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--record", "/proc/x.mcap"]));
+    expect_exit("rehearse --record unwritable", &out, 1, &["/proc/x.mcap"]);
     assert!(!dir.join("run/plant/plant.csv").exists(), "the loop did not start");
 }

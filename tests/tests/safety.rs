@@ -430,6 +430,32 @@ fn an_out_that_cannot_be_a_folder_is_bad_input_for_every_command_and_is_left_alo
     assert!(std::fs::symlink_metadata(&fifo).unwrap().file_type().is_fifo());
 }
 
+/// A record file that is a symbolic link, a hard link to another file or a FIFO is bad input
+/// for the process that would write it (exit 2 naming it); the file behind it is untouched.
+#[test]
+fn a_record_file_that_is_a_link_or_a_fifo_is_refused_and_what_it_names_kept() {
+    let dir = TempDir::new("reclink");
+    let precious = write(&dir, "precious.txt", "someone else's file\n");
+    for (kind, n) in [("symlink", 0), ("hard link", 1), ("FIFO", 2)] {
+        for (bin, csv) in [("controller", "trajectory.csv"), ("plant", "plant.csv")] {
+            let out = dir.join(format!("{bin}{n}"));
+            std::fs::create_dir_all(&out).unwrap();
+            match n {
+                0 => std::os::unix::fs::symlink(&precious, out.join(csv)).unwrap(),
+                1 => std::fs::hard_link(&precious, out.join(csv)).unwrap(),
+                _ => testkit::mkfifo(&out.join(csv)),
+            }
+            let prefix = unique_prefix("rcl");
+            let c = if bin == "plant" { plant_cmd(&prefix, &out, &["--controller-timeout-s", "1"]) } else { controller_cmd(&prefix, &out, &["--plant-timeout-s", "1"]) };
+            let t0 = Instant::now();
+            let o = run(bin, c);
+            expect_exit(&format!("{bin} with {csv} a {kind}"), &o, 2, &["--out", csv]);
+            assert!(t0.elapsed() < PROMPTLY, "{bin}: {:?}", t0.elapsed());
+        }
+    }
+    assert_eq!(std::fs::read_to_string(&precious).unwrap(), "someone else's file\n");
+}
+
 /// A full disk: each record keeps only whole rows, the first failed write is named (file and
 /// row), the process exits 1, no temporary file stays. Needs root (a 64 KiB tmpfs); CI runs as
 /// root. (At 202efe5 both processes left a cut last row and the controller said "Completed".)

@@ -159,10 +159,10 @@ pub enum OutputError {
         role: String,
         pid: String,
     },
-    #[error("{path}: is a {kind}, not a regular file")]
-    NotRegular { path: PathBuf, kind: &'static str },
-    #[error("{path}: has {links} hard links (it is another file too); not written")]
-    HardLinked { path: PathBuf, links: u64 },
+    #[error("{option} {path}: is a {kind}, not a regular file")]
+    NotRegular { option: &'static str, path: PathBuf, kind: &'static str },
+    #[error("{option} {path}: has {links} hard links (it is another file too); not written")]
+    HardLinked { option: &'static str, path: PathBuf, links: u64 },
 }
 
 /// An output directory claimed by this process (see the module docs). Dropping it, or the
@@ -198,17 +198,17 @@ impl OutDir {
         let mut created = std::fs::symlink_metadata(&lock_path).is_err();
         // errors about the lock itself name the lock file, not only the folder
         let lock_io = |source| OutputError::Io { option, path: lock_path.clone(), source };
-        let mut lock = open_lock(&lock_path, true).map_err(lock_io)?;
+        let mut lock = open_lock(&lock_path, true).map_err(|e| unopenable(option, &lock_path, e))?;
         let mut attempts = 1;
         loop {
             let meta = lock.metadata().map_err(lock_io)?;
             if !meta.file_type().is_file() {
-                return Err(OutputError::NotRegular { path: lock_path, kind: file_kind(&meta.file_type()) });
+                return Err(OutputError::NotRegular { option, path: lock_path, kind: file_kind(&meta.file_type()) });
             }
             // another name of the same file (a hard link, e.g. from a `cp -al` backup): writing
             // the pid would damage that file too
             if meta.nlink() > 1 {
-                return Err(OutputError::HardLinked { path: lock_path, links: meta.nlink() });
+                return Err(OutputError::HardLinked { option, path: lock_path, links: meta.nlink() });
             }
             if !try_flock(&lock, true).map_err(io)? {
                 return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.name().into(), pid: holder(&lock) });
@@ -225,7 +225,7 @@ impl OutDir {
             }
             attempts += 1;
             created = std::fs::symlink_metadata(&lock_path).is_err();
-            lock = open_lock(&lock_path, true).map_err(lock_io)?;
+            lock = open_lock(&lock_path, true).map_err(|e| unopenable(option, &lock_path, e))?;
         }
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
@@ -393,6 +393,16 @@ fn live_other_role(dir: &Path, role: Role) -> io::Result<Option<(String, String)
     Ok(None)
 }
 
+/// Why an output could not be opened: what is at `path` when that is the reason (a symbolic
+/// link, which `O_NOFOLLOW` refuses, or a FIFO without a reader, which `O_NONBLOCK` does), else
+/// the error itself.
+fn unopenable(option: &'static str, path: &Path, source: io::Error) -> OutputError {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if !m.file_type().is_file() => OutputError::NotRegular { option, path: path.to_path_buf(), kind: file_kind(&m.file_type()) },
+        _ => OutputError::Io { option, path: path.to_path_buf(), source },
+    }
+}
+
 /// Creates (or truncates) a regular output file, refusing FIFOs, devices and symbolic links
 /// without blocking on them.
 pub fn create_regular(path: &Path) -> Result<File, OutputError> {
@@ -403,13 +413,13 @@ pub fn create_regular(path: &Path) -> Result<File, OutputError> {
         .truncate(false)
         .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
         .open(path)
-        .map_err(io)?;
+        .map_err(|e| unopenable("--out", path, e))?;
     let meta = file.metadata().map_err(io)?;
     if !meta.file_type().is_file() {
-        return Err(OutputError::NotRegular { path: path.to_path_buf(), kind: file_kind(&meta.file_type()) });
+        return Err(OutputError::NotRegular { option: "--out", path: path.to_path_buf(), kind: file_kind(&meta.file_type()) });
     }
     if meta.nlink() > 1 {
-        return Err(OutputError::HardLinked { path: path.to_path_buf(), links: meta.nlink() });
+        return Err(OutputError::HardLinked { option: "--out", path: path.to_path_buf(), links: meta.nlink() });
     }
     file.set_len(0).map_err(io)?;
     Ok(file)

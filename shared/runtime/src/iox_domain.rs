@@ -59,6 +59,8 @@ pub enum DomainError {
     RootIo(PathBuf, String),
     #[error("--iceoryx2-root {0}: is a symbolic link or not a directory")]
     RootNotDir(PathBuf),
+    #[error("--iceoryx2-root {0}: iceoryx2 accepts only a UTF-8 path of letters, digits and . _ - / here")]
+    RootChars(PathBuf),
     #[error("--iceoryx2-root {path}: owned by uid {owner}, not by this user (uid {me}): another user could replace the run's files; use a directory of your own")]
     RootForeignOwner { path: PathBuf, owner: u32, me: u32 },
     #[error("--iceoryx2-root {path}: mode {mode:o} lets group or others write to it; use a directory only its owner can write (0700)")]

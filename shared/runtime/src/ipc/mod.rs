@@ -182,10 +182,16 @@ impl IpcConfig {
     /// Same configuration under another iceoryx2 root (`--iceoryx2-root`); `None` keeps it.
     /// Checks again that the prefix fits under it.
     pub fn with_root(mut self, root: Option<&std::path::Path>) -> Result<Self, IpcError> {
-        if let Some(r) = root {
-            let r = iox_domain::normalized(r);
+        if let Some(given) = root {
+            let r = iox_domain::normalized(given);
             if !r.is_absolute() {
                 return Err(IpcError::Domain(iox_domain::DomainError::RootIo(r, "must be an absolute path".into())));
+            }
+            // iceoryx2 takes the root as a path of its own, of a restricted character set (it
+            // calls any other "ExceedsMaximumLength")
+            let text = format!("{}/", r.display());
+            if given.to_str().is_none() || Path::new(text.as_bytes()).is_err() {
+                return Err(IpcError::Domain(iox_domain::DomainError::RootChars(r)));
             }
             iox_domain::check_prefix_fits(&self.prefix, &r).map_err(IpcError::Domain)?;
             self.root = r;

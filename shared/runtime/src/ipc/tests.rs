@@ -560,3 +560,17 @@ fn no_wait_misses_a_sample_however_the_last_one_was_taken() {
     assert_eq!(received_by_wait, rounds - rounds / 3);
     assert!(wakeups <= 2 * received_by_wait, "{wakeups} wake-ups for {received_by_wait} samples received by a wait ({waited} of them blocked)");
 }
+
+/// A root iceoryx2 cannot take (not UTF-8, or characters outside its path set) is refused
+/// naming `--iceoryx2-root`, where iceoryx2 itself would say "ExceedsMaximumLength".
+#[test]
+fn a_root_iceoryx2_cannot_take_is_refused_naming_the_option() {
+    use std::os::unix::ffi::OsStrExt;
+    let odd = std::path::PathBuf::from(std::ffi::OsStr::from_bytes(b"/tmp/i\xff"));
+    for root in [odd.as_path(), std::path::Path::new("/tmp/é")] {
+        let e = IpcConfig::new("rootchars").unwrap().with_root(Some(root)).unwrap_err();
+        assert!(matches!(e, IpcError::Domain(iox_domain::DomainError::RootChars(_))), "{e}");
+        assert!(e.to_string().contains("--iceoryx2-root"), "{e}");
+    }
+    assert!(IpcConfig::new("rootchars").unwrap().with_root(Some(std::path::Path::new("/tmp/ok_root-1.x"))).is_ok());
+}
