@@ -75,11 +75,10 @@ pub(crate) fn check_record_path(option: &str, out: &Path, record: &Path) -> Resu
         return refuse(&format!("is {place} or a folder above it"));
     }
     let latest = (option == "--out-root").then(|| out_at.join("latest"));
-    let rel = match through_latest(record, latest.as_deref()) {
-        true => return refuse(&format!("goes through {}, which will be the new run's folder", out_at.join("latest").display())),
-        false => within(&record_at, &out_at),
-    };
-    if let Some(rel) = rel {
+    if through_latest(record, latest.as_deref()) {
+        return refuse(&format!("goes through {}, which will be the new run's folder", out_at.join("latest").display()));
+    }
+    if let Some(rel) = within(&record_at, &out_at) {
         let name = rel.as_os_str().as_bytes();
         let direct = rel.components().count() == 1;
         if !(direct && name.ends_with(b".mcap") && !RUN_FILES.iter().any(|f| f.as_bytes() == name)) {
@@ -87,9 +86,11 @@ pub(crate) fn check_record_path(option: &str, out: &Path, record: &Path) -> Resu
         }
         return Ok(());
     }
-    // outside the run's folder: its folder must be there (the recorder makes only the file)
+    // outside the run's folder: its folder must be there, or be made with the run's (an
+    // ancestor of it, as `out/` for `--record out/run.mcap` under `out/rehearse`); the recorder
+    // makes only the file
     match record_at.parent() {
-        Some(parent) if !parent.is_dir() => refuse(&format!("{} is not a folder that exists", parent.display())),
+        Some(parent) if !parent.is_dir() && !out_at.starts_with(parent) => refuse(&format!("{} is not a folder that exists", parent.display())),
         _ => Ok(()),
     }
 }
@@ -225,6 +226,10 @@ mod tests {
             let e = check_record_path("--out", &dir, &r).unwrap_err();
             assert!(e.contains(why), "{e}");
         }
+        // a folder the run makes (an ancestor of its own): as for `--record out/run.mcap` with
+        // the default root out/rehearse on a fresh checkout
+        let fresh = t.join("fresh");
+        assert_eq!(check_record_path("--out-root", &fresh.join("rehearse"), &fresh.join("run.mcap")), Ok(()));
         // a loop of links is not inside: the recorder's own open then fails on it
         assert_eq!(check_record_path("--out", &dir, &t.join("loop1/x.csv")), Ok(()));
         // under a root: through `latest`, which will point at the new run, wherever it points
