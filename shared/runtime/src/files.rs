@@ -201,15 +201,7 @@ impl OutDir {
         let mut lock = open_lock(&lock_path, true).map_err(|e| unopenable(option, &lock_path, e))?;
         let mut attempts = 1;
         loop {
-            let meta = lock.metadata().map_err(lock_io)?;
-            if !meta.file_type().is_file() {
-                return Err(OutputError::NotRegular { option, path: lock_path, kind: file_kind(&meta.file_type()) });
-            }
-            // another name of the same file (a hard link, e.g. from a `cp -al` backup): writing
-            // the pid would damage that file too
-            if meta.nlink() > 1 {
-                return Err(OutputError::HardLinked { option, path: lock_path, links: meta.nlink() });
-            }
+            of_its_own(option, &lock_path, &lock.metadata().map_err(lock_io)?)?;
             if !try_flock(&lock, true).map_err(io)? {
                 return Err(OutputError::InUse { option, path: dir.to_path_buf(), role: role.name().into(), pid: holder(&lock) });
             }
@@ -235,15 +227,14 @@ impl OutDir {
             // not known to be free: refused, not taken blind
             Err(source) => Some(io(source)),
         };
+        let claim = OutDir { path: dir.to_path_buf(), lock, lock_path, created, made_dir };
         if let Some(refusal) = refusal {
             // refused: nothing of ours stays in the live run's folder (a lock file left there
             // would make it look like a run of this role, e.g. to --keep-runs)
-            if created {
-                let _ = std::fs::remove_file(&lock_path);
-            }
+            claim.abandon();
             return Err(refusal);
         }
-        Ok(OutDir { path: dir.to_path_buf(), lock, lock_path, created, made_dir })
+        Ok(claim)
     }
 
     /// Says who holds the folder: writes this process's pid into the lock (for the message a
@@ -393,6 +384,19 @@ fn live_other_role(dir: &Path, role: Role) -> io::Result<Option<(String, String)
     Ok(None)
 }
 
+/// An output (or lock) file must be a regular file of its own: not a FIFO or a device, and
+/// without another hard link (e.g. from a `cp -al` backup), through which writing it would
+/// damage another file too.
+fn of_its_own(option: &'static str, path: &Path, meta: &std::fs::Metadata) -> Result<(), OutputError> {
+    if !meta.file_type().is_file() {
+        return Err(OutputError::NotRegular { option, path: path.to_path_buf(), kind: file_kind(&meta.file_type()) });
+    }
+    if meta.nlink() > 1 {
+        return Err(OutputError::HardLinked { option, path: path.to_path_buf(), links: meta.nlink() });
+    }
+    Ok(())
+}
+
 /// Why an output could not be opened: what is at `path` when that is the reason (a symbolic
 /// link, which `O_NOFOLLOW` refuses, or a FIFO without a reader, which `O_NONBLOCK` does), else
 /// the error itself.
@@ -414,13 +418,7 @@ pub fn create_regular(path: &Path) -> Result<File, OutputError> {
         .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
         .open(path)
         .map_err(|e| unopenable("--out", path, e))?;
-    let meta = file.metadata().map_err(io)?;
-    if !meta.file_type().is_file() {
-        return Err(OutputError::NotRegular { option: "--out", path: path.to_path_buf(), kind: file_kind(&meta.file_type()) });
-    }
-    if meta.nlink() > 1 {
-        return Err(OutputError::HardLinked { option: "--out", path: path.to_path_buf(), links: meta.nlink() });
-    }
+    of_its_own("--out", path, &file.metadata().map_err(io)?)?;
     file.set_len(0).map_err(io)?;
     Ok(file)
 }
