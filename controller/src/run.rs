@@ -346,11 +346,12 @@ impl<'a> Session<'a> {
     /// action on the answer itself) is what the timing and safety claims rest on.
     fn handle(&mut self, endpoint: &mut ControllerEndpoint, sample: StateSample, received_ns: u64) -> Result<Handled, RunError> {
         let origin = endpoint.last_origin();
+        let in_contract = sample.check_contract().is_ok();
         // A new publisher whose sequence starts again is a new plant even under the same run id
         // (a rig restarted with a fixed id): the old one's last seq must not refuse it. (A new
         // publisher that goes on with the sequence, a restarted bridge, is the same run.)
         let restarted_same_id = self.plant_run == Some(sample.plant_run_id) && origin != self.plant_origin && self.last_seq.is_some_and(|l| sample.seq <= l);
-        if (self.plant_run != Some(sample.plant_run_id) || restarted_same_id) && sample.check_contract().is_ok() {
+        if (self.plant_run != Some(sample.plant_run_id) || restarted_same_id) && in_contract {
             // A new plant run is accepted only when the previous plant is gone: declared lost,
             // or replaced (the state service allows one publisher, so another publisher id
             // means the previous plant's endpoint no longer exists). Another run id from the
@@ -386,10 +387,10 @@ impl<'a> Session<'a> {
         // A sample outside the contract says nothing about who publishes this run: taking its
         // publisher as the plant's would make a restarted rig whose first sample is refused
         // look like the old one, whose last seq then refuses the new one's for good.
-        if sample.check_contract().is_ok() {
+        if in_contract {
             self.plant_origin = origin;
         }
-        if sample.has(state_flags::FINAL) && sample.check_contract().is_ok() && self.plant_run == Some(sample.plant_run_id) {
+        if sample.has(state_flags::FINAL) && in_contract && self.plant_run == Some(sample.plant_run_id) {
             // The plant's last sample ends the run whatever its values: a plant that ends in
             // its safe state (a state out of range) must not leave the controller waiting.
             // Answered so the plant can finish; not a control step.
