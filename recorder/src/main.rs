@@ -126,7 +126,7 @@ enum End {
 /// The recording's metadata: machine and build, the command line, the loop's configuration,
 /// the user's `--meta` entries.
 fn metadata(cli: &Cli, config: Option<&shared::config::Config>) -> Result<BTreeMap<String, String>, Fail> {
-    let argv: Vec<String> = std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect();
+    let argv = provenance::argv();
     let mut m = host::entries(&argv);
     m.insert("prefix".into(), cli.prefix.clone());
     m.insert("started_unix_ns".into(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos()).to_string());

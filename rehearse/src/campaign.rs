@@ -409,10 +409,10 @@ const CAMPAIGN_OPTIONS: [&str; 3] = ["--campaign", "--campaign-jobs", "--out"];
 /// `rehearse --campaign FILE`.
 pub fn command(file: &Path, jobs: Option<usize>, out: &Path) -> std::process::ExitCode {
     let result = (|| {
-        if out.to_str().is_none() {
-            return Err(CampaignError::bad("--out", format!("{}: is not UTF-8; give a path in UTF-8", out.display())));
+        if let Some(why) = crate::cli::not_utf8("--out", out) {
+            return Err(CampaignError::bad("--out", why));
         }
-        let mut args = std::env::args_os().skip(1).map(|a| a.to_string_lossy().into_owned());
+        let mut args = provenance::argv().into_iter().skip(1);
         while let Some(a) = args.next() {
             let name = a.split('=').next().unwrap_or_default().to_string();
             if !CAMPAIGN_OPTIONS.contains(&name.as_str()) {

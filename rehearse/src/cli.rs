@@ -186,6 +186,11 @@ impl Cli {
     }
 }
 
+/// Why the path given as `option` cannot be passed on as text, if it cannot.
+pub(crate) fn not_utf8(option: &str, path: &std::path::Path) -> Option<String> {
+    path.to_str().is_none().then(|| format!("{option} {}: is not UTF-8; give a path in UTF-8", path.display()))
+}
+
 /// The configuration as the children will resolve it (checked here first for a clean exit 2).
 pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     range("--time-scale", cli.time_scale, 0.0, 1000.0)?;
@@ -206,10 +211,8 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     }
     // paths go to the processes and bridges on their command lines and into JSON as text
     let paths = [("--out", &cli.out), ("--out-root", &cli.runs.out_root), ("--record", &cli.record), ("--config", &cli.scenario.config), ("--iceoryx2-root", &cli.iceoryx2_root)];
-    for (option, path) in paths {
-        if let Some(p) = path.as_ref().filter(|p| p.to_str().is_none()) {
-            return Err(bad(format!("{option} {}: is not UTF-8; give a path in UTF-8", p.display())));
-        }
+    if let Some(why) = paths.iter().find_map(|(option, path)| not_utf8(option, path.as_deref()?)) {
+        return Err(bad(why));
     }
     if let Some(d) = cli.scenario.duration {
         range("--duration", d, 0.0, 1e9)?;
@@ -254,7 +257,7 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
         return Err(bad(format!("--bridge-lease-ms: {} must be in 100..=600000", cli.bridge_lease_ms)));
     }
     if let Some(r) = &cli.iceoryx2_root {
-        let r = r.to_str().ok_or_else(|| bad("--iceoryx2-root: not UTF-8"))?;
+        let r = r.to_string_lossy(); // UTF-8: checked with the other paths above
         if !r.starts_with('/') {
             return Err(bad(format!("--iceoryx2-root: {r:?} must be an absolute path")));
         }

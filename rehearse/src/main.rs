@@ -276,7 +276,7 @@ impl<'a> SetUp<'a> {
     fn new(cli: &'a Cli) -> Result<SetUp<'a>, Fail> {
         let config = resolve(cli)?;
         let criteria = cli.criteria.as_deref().map(criteria::parse).transpose().map_err(|e| bad(e.to_string()))?.unwrap_or_default();
-        let argv: Vec<String> = std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect();
+        let argv = provenance::argv();
         let provenance = provenance::Provenance::collect(&format!("rehearse {}", env!("CARGO_PKG_VERSION")), &argv, std::time::SystemTime::now());
         let rt_check = runtime::rt::RtArgs { cpu: cli.plant_cpu, fifo_priority: cli.fifo_priority.map(|p| p.saturating_add(1).min(99)), mlockall: false, strict_rt: false };
         rt_check.validate().map_err(|e| bad(format!("plant {e}")))?;
@@ -406,7 +406,7 @@ fn start_and_supervise(s: &SetUp<'_>) -> Result<Ran, Fail> {
             prefix: &s.plant_prefix,
             config: &s.config_path,
             meta: vec![
-                format!("rehearse_command_line={}", std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect::<Vec<_>>().join(" ")),
+                format!("rehearse_command_line={}", provenance::argv().join(" ")),
                 format!("plant_command_line={} {}", s.plant_bin.display(), with_out(&s.plant_args, plant_dir).join(" ")),
                 format!("controller_command_line={} {}", s.controller_bin.display(), with_out(&s.ctl_args, ctl_dir).join(" ")),
             ],

@@ -101,6 +101,12 @@ impl Uname {
 }
 
 /// A command line as one string, each argument quoted for a POSIX shell when it needs it.
+/// This process's arguments as text (a non-UTF-8 byte as U+FFFD: for records, never a panic
+/// as `std::env::args` would).
+pub fn argv() -> Vec<String> {
+    std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect()
+}
+
 pub fn command_line(args: &[String]) -> String {
     let quote = |a: &String| {
         if !a.is_empty() && a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@".contains(c)) {
