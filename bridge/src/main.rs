@@ -79,7 +79,7 @@ fn gen_certs(a: GenCertsArgs) -> Exit {
 }
 
 fn main() {
-    let mut cli = Cli::parse();
+    let mut cli: Cli = runtime::cli::parse_command_line();
     if let Some(Command::GenCerts(a)) = cli.command.take() {
         std::process::exit(gen_certs(a).code());
     }

@@ -610,7 +610,7 @@ fn offline(args: OfflineArgs) -> ExitCode {
 
 fn main() -> ExitCode {
     lmi::blas::single_threaded();
-    let cli = Cli::parse();
+    let cli: Cli = runtime::cli::parse_command_line();
     match cli.command {
         Command::Offline(args) => offline(args),
         Command::Run(args) => run_controller(args),

@@ -238,7 +238,7 @@ fn resolve(cli: &Cli) -> Result<Config, Fail> {
 
 fn main() -> ExitCode {
     runtime::signals::install();
-    let cli = Cli::parse();
+    let cli: Cli = runtime::cli::parse_command_line();
     match real_main(&cli) {
         Ok(code) => ExitCode::from(code),
         Err(fail) => {

@@ -397,7 +397,7 @@ impl Outputs {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli: Cli = runtime::cli::parse_command_line();
     match run(&cli) {
         Ok(End::Done) => ExitCode::SUCCESS,
         Ok(End::Signalled) => ExitCode::from(signals::exit_code()),

@@ -39,7 +39,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, ExitStatus};
 use std::time::{Duration, Instant};
 
-use clap::Parser;
 use serde_json::{json, Map, Value};
 use merge::{get, read_json};
 use scenario::{Derived, Scenario, Target, Victim};
@@ -177,7 +176,7 @@ pub(crate) fn exit_code_of(s: Option<ExitStatus>) -> Value {
 
 fn main() -> ExitCode {
     runtime::signals::install();
-    let cli = Cli::parse();
+    let cli: Cli = runtime::cli::parse_command_line();
     if let Some(file) = &cli.campaign {
         return campaign::command(file, cli.campaign_jobs, cli.out.as_deref().unwrap_or(Path::new(campaign::DEFAULT_OUT)));
     }

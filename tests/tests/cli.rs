@@ -204,3 +204,28 @@ fn a_controller_is_not_offered_the_true_mass_which_a_simulation_takes() {
     assert_eq!(cases.len(), 1, "{summary}");
     assert_eq!((cases[0]["mass_scale"].as_f64(), cases[0]["inertia_scale"].as_f64()), (Some(2.0), Some(1.5)), "{summary}");
 }
+
+/// A text option given bytes that are not UTF-8 is bad input naming the option, in every
+/// binary (clap alone says "invalid UTF-8 was detected in one or more arguments"), also when
+/// a path option before it holds such bytes too (paths may).
+#[test]
+fn a_text_option_that_is_not_utf8_is_refused_naming_the_option_in_every_binary() {
+    use std::ffi::OsStr;
+    use std::os::unix::ffi::OsStrExt;
+    let dir = TempDir::new("notutf8");
+    let bad = OsStr::from_bytes(b"lt\xffx");
+    let path = dir.join(OsStr::from_bytes(b"out\xfe"));
+    for (bin, sub) in [("controller", &["run"][..]), ("plant", &[]), ("rehearse", &[]), ("recorder", &[]), ("bridge", &["--role", "plant-side"])] {
+        let mut c = command(bin);
+        c.args(sub);
+        if bin != "bridge" {
+            c.arg("--out").arg(&path);
+        }
+        c.arg("--prefix").arg(bad);
+        let t0 = Instant::now();
+        let out = run(bin, c);
+        expect_exit(&format!("{bin} --prefix <not UTF-8>"), &out, 2, &["--prefix", "not UTF-8"]);
+        assert!(t0.elapsed() < Duration::from_secs(5), "{bin}: {:?}", t0.elapsed());
+        assert!(!path.exists(), "{bin} made {}", path.display());
+    }
+}

@@ -3,10 +3,12 @@
 //! exit-code list each `--help` ends with, and the configuration options (`--config`,
 //! `--formulation`, ...) that the controller's commands and `rehearse` share.
 
+use std::ffi::OsString;
 use std::path::PathBuf;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
-use clap::Args;
+use clap::error::ErrorKind;
+use clap::{Args, Parser};
 use shared::choice::Choice;
 use shared::config::{Config, ConfigError, Formulation, ReferenceKind, VertexSet};
 
@@ -31,6 +33,40 @@ pub fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> 
     } else {
         Err(BadOption { option, message: format!("{v} must be > {lo_excl} and <= {hi_incl}") })
     }
+}
+
+/// This process's command line parsed as `C`, exiting as clap does on bad usage (exit 2;
+/// `--help` and `--version` exit 0). clap's own message for a text option given bytes that
+/// are not UTF-8 names no option; this one names it.
+pub fn parse_command_line<C: Parser>() -> C {
+    let args: Vec<OsString> = std::env::args_os().collect();
+    match C::try_parse_from(&args) {
+        Ok(cli) => cli,
+        Err(e) if e.kind() == ErrorKind::InvalidUtf8 => {
+            let why = not_utf8_argument::<C>(&args).unwrap_or_else(|| "an argument is not UTF-8".into());
+            eprintln!("error: {why}\n\nFor more information, try '--help'.");
+            std::process::exit(2);
+        }
+        Err(e) => e.exit(),
+    }
+}
+
+/// Which argument of `args` clap refuses for not being UTF-8, named by its option: the first
+/// non-UTF-8 argument whose parse still fails so with every other one made UTF-8 (path
+/// options take any bytes, so the first such argument need not be the one refused).
+fn not_utf8_argument<C: Parser>(args: &[OsString]) -> Option<String> {
+    let lossy = |a: &OsString| OsString::from(a.to_string_lossy().into_owned());
+    let culprit = (1..args.len()).filter(|&i| args[i].to_str().is_none()).find(|&i| {
+        let others_utf8: Vec<OsString> = args.iter().enumerate().map(|(j, a)| if j == i { a.clone() } else { lossy(a) }).collect();
+        C::try_parse_from(others_utf8).is_err_and(|e| e.kind() == ErrorKind::InvalidUtf8)
+    })?;
+    let text = args[culprit].to_string_lossy();
+    let previous = args[culprit - 1].to_str().filter(|p| p.starts_with('-') && culprit > 1);
+    Some(match (text.split_once('='), previous) {
+        (Some((option, value)), _) if option.starts_with("--") && option.is_ascii() => format!("{option}: {value:?} is not UTF-8; give it in UTF-8"),
+        (_, Some(option)) => format!("{option}: {text:?} is not UTF-8; give it in UTF-8"),
+        _ => format!("argument {culprit} ({text:?}) is not UTF-8; give it in UTF-8"),
+    })
 }
 
 /// The end of every binary's `--help` (`after_help`): what each exit code means, the same in
@@ -101,6 +137,35 @@ mod tests {
     struct Cli {
         #[arg(long, value_parser = choice::<SolverKind>(), default_value_t = SolverKind::Clarabel)]
         solver: SolverKind,
+    }
+
+    #[derive(Parser)]
+    struct Paths {
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        prefix: Option<String>,
+        #[arg(long)]
+        meta: Option<String>,
+    }
+
+    fn os(args: &[&[u8]]) -> Vec<OsString> {
+        use std::os::unix::ffi::OsStringExt;
+        args.iter().map(|a| OsString::from_vec(a.to_vec())).collect()
+    }
+
+    #[test]
+    fn a_text_option_given_bytes_that_are_not_utf8_is_named_not_a_path_option_before_it() {
+        let args = os(&[b"t", b"--out", b"/tmp/\xff", b"--prefix", b"ab\xfe", b"--meta", b"ok"]);
+        assert_eq!(Paths::try_parse_from(&args).err().map(|e| e.kind()), Some(ErrorKind::InvalidUtf8));
+        let why = not_utf8_argument::<Paths>(&args).unwrap();
+        assert!(why.starts_with("--prefix: ") && why.contains("not UTF-8"), "{why}");
+        let args = os(&[b"t", b"--meta=\xffx"]);
+        let why = not_utf8_argument::<Paths>(&args).unwrap();
+        assert!(why.starts_with("--meta: ") && why.contains("not UTF-8"), "{why}");
+        // a path option takes any bytes: nothing to name
+        assert!(Paths::try_parse_from(os(&[b"t", b"--out", b"\xff"])).is_ok());
+        assert_eq!(not_utf8_argument::<Paths>(&os(&[b"t", b"--out", b"\xff"])), None);
     }
 
     #[test]
