@@ -91,7 +91,7 @@ pub(crate) struct Cli {
     /// Output directory of `bridge_summary.json`.
     #[arg(long, default_value = "out/bridge")]
     pub(crate) out: PathBuf,
-    /// Stop by itself after this many seconds (0: run until SIGINT/SIGTERM).
+    /// Stop by itself after this many seconds (0: run until SIGINT/SIGTERM/SIGHUP).
     #[arg(long, default_value_t = 0.0)]
     pub(crate) max_runtime_s: f64,
     /// A Zenoh JSON5 configuration file (.json5 or .json, at most 1 MiB) applied first (the

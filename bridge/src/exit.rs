@@ -6,7 +6,7 @@
 /// How a bridge process ends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Exit {
-    /// Stopped by SIGINT/SIGTERM or `--max-runtime-s`; `gen-certs` done.
+    /// Stopped by SIGINT/SIGTERM/SIGHUP or `--max-runtime-s`; `gen-certs` done.
     Stopped = 0,
     /// Any other failure (Zenoh could not start, a local endpoint could not be made, ...).
     Failed = 1,

@@ -2,7 +2,6 @@
 //! session, frames both ways, checkpoints.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::atomic::Ordering;
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::Arc;
 use std::time::Duration;
@@ -21,7 +20,6 @@ use shared::contract::mono_now_ns;
 use runtime::ipc::IpcConfig;
 use shared::timing::LatencyRecorder;
 use crate::settings::{zenoh_config, LinkSecurity, Settings};
-use crate::signals::{install_signals, STOP};
 
 /// What the Zenoh callbacks hand to the main loop.
 pub(crate) enum Inbound<T> {
@@ -121,7 +119,7 @@ pub(crate) fn spawn_presence_thread<T: Send + 'static>(cfg: IpcConfig, node: &'s
         .spawn(move || {
             let (mut reported, mut absent) = (false, 0u32);
             let mut warned = false;
-            while !STOP.load(Ordering::SeqCst) {
+            while !runtime::signals::stop_requested() {
                 match bridge::local::local_peer_alive(&cfg, node) {
                     Ok(alive) => {
                         absent = if alive { 0 } else { absent.saturating_add(1) };
@@ -164,7 +162,8 @@ pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>)
         Ok(w) => Arc::new(w),
         Err(e) => return (fatal("failed", Exit::Failed, format!("eventfd: {e}")), None),
     };
-    install_signals(&waker);
+    runtime::signals::install();
+    runtime::signals::also_wake(waker.fd());
     if let LinkSecurity::Tls { material, .. } = &s.security {
         for w in &material.warnings {
             eprintln!("bridge: warning: {w}");
@@ -323,7 +322,7 @@ pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>)
 impl<R: LocalRole> Bridge<R> {
     pub(crate) fn main_loop(&mut self, started: u64) -> Outcome {
         loop {
-            if STOP.load(Ordering::SeqCst) {
+            if runtime::signals::stop_requested() {
                 return Outcome { end: "stopped", detail: None, exit_code: Exit::Stopped.code() };
             }
             let now = mono_now_ns();

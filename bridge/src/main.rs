@@ -28,15 +28,11 @@
 //! so a killed bridge leaves its counts up to the last second.
 //!
 //! The binary's own modules: the command line (`cli`), its validation into [`settings::Settings`]
-//! (`settings`), the forwarding loop (`forward`) and the signal handling (`signals`).
+//! (`settings`), the forwarding loop (`forward`).
 
 mod cli;
 mod forward;
 mod settings;
-mod signals;
-
-
-use clap::Parser;
 
 use bridge::local::{ControllerSide, PlantSide, Side};
 use bridge::exit::Exit;

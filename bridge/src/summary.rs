@@ -116,7 +116,7 @@ pub struct BridgeSummary {
     pub connect: Vec<String>,
     pub lease_ms: u64,
     pub contract_id: String,
-    /// `stopped` (SIGINT/SIGTERM), `max_runtime`, `refused_peer`, `failed`; `running` in a
+    /// `stopped` (SIGINT/SIGTERM/SIGHUP), `max_runtime`, `refused_peer`, `failed`; `running` in a
     /// checkpoint written during the run (what a killed bridge leaves behind). The key is
     /// `outcome`: `end` is a jq keyword.
     #[serde(rename = "outcome")]

@@ -63,7 +63,7 @@ pub struct RunOptions {
 pub enum RunEnd {
     /// The plant's FINAL sample was answered.
     Completed,
-    /// SIGINT / SIGTERM.
+    /// SIGINT / SIGTERM / SIGHUP (also when the plant's ABORTED final came first).
     Interrupted,
     /// The plant vanished and did not come back within the timeout.
     PlantLost,
@@ -80,7 +80,7 @@ pub enum RunEnd {
 
 impl RunEnd {
     /// Process exit code: 0 completed, 128 + the signal's number when interrupted (130 for
-    /// SIGINT, 143 for SIGTERM), 3 no plant, 4 plant lost or ended its run early, 1 failed.
+    /// SIGINT, 143 for SIGTERM, 129 for SIGHUP), 3 no plant, 4 plant lost or ended its run early, 1 failed.
     pub fn exit_code(&self) -> u8 {
         match self {
             RunEnd::Completed => 0,
@@ -806,6 +806,9 @@ pub fn run(config: &Config, opts: &RunOptions) -> Result<RunEnd, RunError> {
                 };
                 match session.handle(&mut endpoint, sample, mono_now_ns())? {
                     Handled::Final { aborted: false } => return Ok(RunEnd::Completed),
+                    // stopped itself too (rehearse forwards one stop to both): the operator's
+                    // stop ended the run, the plant's ABORTED is its echo
+                    Handled::Final { aborted: true } if signals::stop_requested() => return Ok(RunEnd::Interrupted),
                     Handled::Final { aborted: true } => return Ok(RunEnd::PlantAborted),
                     Handled::OutsideDesign => return Ok(RunEnd::OutsideDesign),
                     Handled::Continue => {}

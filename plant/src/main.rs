@@ -6,7 +6,7 @@
 //! and the bound; also an unusable `NOTIFY_SOCKET` / `WATCHDOG_USEC` of systemd); 3 no
 //! controller appeared within `--controller-timeout-s`; 4 no live controller for longer than
 //! `--controller-timeout-s` mid-run; 9 an injected `--fault exit`;
-//! 128 + signal when stopped by SIGINT/SIGTERM (outputs are written in every case once the
+//! 128 + signal when stopped by SIGINT/SIGTERM/SIGHUP (outputs are written in every case once the
 //! output directory exists; `summary.json` is also rewritten every 50 periods, so a killed
 //! plant leaves a recent one with `outcome: "running"`).
 

@@ -4,7 +4,7 @@
 //!
 //! Exit codes: 0 ended by `--exit-after-final` or `--duration-s`; 1 a failure (the file
 //! could not be written: the message names it, what was written stays readable); 2 bad input;
-//! 128 + signal when stopped by SIGINT/SIGTERM (the file is finished first).
+//! 128 + signal when stopped by SIGINT/SIGTERM/SIGHUP (the file is finished first).
 
 mod host;
 mod tap;

@@ -951,3 +951,103 @@ fn a_root_or_segment_another_user_controls_is_refused() {
     let _ = std::fs::remove_file(&seg);
     expect_exit("plant, another user's management segment", &out, 2, &["--prefix", "uid 65534"]);
 }
+
+/// `cmd` started with SIGHUP's disposition `action` (SIG_DFL, or SIG_IGN as `nohup` sets it),
+/// whatever this test process inherited (the suite itself may run under `nohup`).
+fn with_sighup(mut cmd: Command, action: libc::sighandler_t) -> Command {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: signal(2) between fork and exec is async-signal-safe
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::signal(libc::SIGHUP, action);
+            Ok(())
+        });
+    }
+    cmd
+}
+
+/// Waits for `child` (up to `limit`, then kills it and fails).
+fn wait_limited(what: &str, child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{what} did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The ssh session of a long rehearsal drops: its terminal hangs up (every write to it fails
+/// with EIO from then on) and SIGHUP comes. The rehearsal stops as on SIGTERM, with its
+/// outputs written, its processes stopped the same way, and exit 129; it used to die of the
+/// signal with no `summary.json`.
+#[test]
+fn a_hangup_stops_a_rehearsal_with_its_outputs_written_although_its_terminal_is_gone() {
+    use std::os::fd::{FromRawFd, OwnedFd};
+    use std::os::unix::fs::OpenOptionsExt;
+    let dir = TempDir::new("hangup");
+    // the terminal: a pseudo-terminal, both ends close-on-exec from their creation (a process
+    // that inherited the master, this test's or another test's, would keep it from hanging up)
+    // SAFETY: posix_openpt with valid flags; the descriptor is owned once
+    let master = unsafe { libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY | libc::O_CLOEXEC) };
+    assert!(master >= 0, "posix_openpt: {}", std::io::Error::last_os_error());
+    let master = unsafe { OwnedFd::from_raw_fd(master) };
+    let mut name = [0 as libc::c_char; 128];
+    // SAFETY: grantpt/unlockpt/ptsname_r on our own master with a buffer of the given size
+    unsafe {
+        use std::os::fd::AsRawFd;
+        assert!(libc::grantpt(master.as_raw_fd()) == 0 && libc::unlockpt(master.as_raw_fd()) == 0);
+        assert_eq!(libc::ptsname_r(master.as_raw_fd(), name.as_mut_ptr(), name.len()), 0);
+    }
+    // SAFETY: ptsname_r wrote a NUL-terminated name into the buffer
+    let name = unsafe { std::ffi::CStr::from_ptr(name.as_ptr()) }.to_str().unwrap().to_string();
+    let slave: OwnedFd = std::fs::OpenOptions::new().read(true).write(true).custom_flags(libc::O_NOCTTY).open(&name).unwrap().into();
+    let mut c = with_sighup(command("rehearse"), libc::SIG_DFL);
+    c.args(["--no-plots", "--solver", "ipm", "--prefix", &unique_prefix("hup"), "--mode", "realtime", "--duration", "600"]).arg("--out").arg(dir.join("run"));
+    c.stdin(std::process::Stdio::null()).stdout(slave.try_clone().unwrap()).stderr(slave);
+    let mut child = c.spawn().unwrap();
+    testkit::wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
+    // the terminal hangs up, then the signal comes (the kernel's order)
+    drop(master);
+    // SAFETY: kill on our own, not yet reaped child
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGHUP) };
+    let t0 = Instant::now();
+    let status = wait_limited("rehearse after SIGHUP", &mut child, Duration::from_secs(60));
+    // None: killed by the signal (no handler); 101: a panic writing to the hung-up terminal
+    assert_eq!(status.code(), Some(129), "{status:?}");
+    assert!(t0.elapsed() < Duration::from_secs(15), "stopping took {:?}", t0.elapsed());
+    let s = read_json(&dir.join("run/summary.json"));
+    assert_eq!(s["exit_codes"], serde_json::json!({"plant": 129, "controller": 129}), "{s}");
+    assert_eq!(s["outcomes"], serde_json::json!({"plant": "interrupted", "controller": "interrupted"}), "{s}");
+    assert_outputs_parseable(&dir.join("run"));
+}
+
+/// A process started with SIGHUP ignored (`nohup`) keeps it ignored: a controller waiting for
+/// its plant outlives a SIGHUP; without `nohup` the SIGHUP stops it at once with 129.
+#[test]
+fn sighup_stops_a_controller_unless_it_was_started_under_nohup() {
+    let dir = TempDir::new("nohup");
+    let under_nohup = with_sighup(controller_cmd(&unique_prefix("nhp"), &dir.join("c1"), &["--plant-timeout-s", "60"]), libc::SIG_IGN);
+    let ctl = Proc::spawn("controller under nohup", under_nohup);
+    let plain = Proc::spawn("controller", with_sighup(controller_cmd(&unique_prefix("nhp"), &dir.join("c2"), &["--plant-timeout-s", "60"]), libc::SIG_DFL));
+    // both are past their start-up (the handler installed) once their outputs exist
+    for d in ["c1", "c2"] {
+        testkit::wait_for_file(&dir.join(d).join("trajectory.csv"), Duration::from_secs(60));
+    }
+    ctl.signal(libc::SIGHUP);
+    plain.signal(libc::SIGHUP);
+    let t0 = Instant::now();
+    let out = plain.finish();
+    assert_eq!(out.status.code(), Some(129), "{}", stderr(&out));
+    assert!(t0.elapsed() < PROMPTLY, "{:?}", t0.elapsed());
+    // had the SIGHUP stopped it, it would have ended as the other did, long ago
+    std::thread::sleep(Duration::from_millis(500));
+    ctl.signal(libc::SIGTERM);
+    let out = ctl.finish();
+    assert_eq!(out.status.code(), Some(143), "the SIGHUP under nohup ended it: {}", stderr(&out));
+}

@@ -73,8 +73,8 @@ fn not_utf8_argument<C: Parser>(args: &[OsString]) -> Option<String> {
 /// every binary (README, *Exit codes*; docs/faults.md per binary).
 pub const EXIT_CODES: &str = "\
 Exit codes (the same in every labmate binary):
-  0        completed (also after faults it handled); the bridge: stopped by SIGINT/SIGTERM
-           or --max-runtime-s
+  0        completed (also after faults it handled); the bridge: stopped by a signal
+           (SIGINT, SIGTERM, SIGHUP) or --max-runtime-s
   1        failure: I/O, IPC, a failed process, a refused real-time request with --strict-rt
            (the message names the file or cause)
   2        bad input: an option, the configuration, a file, a prefix or folder in use (the
@@ -86,7 +86,8 @@ Exit codes (the same in every labmate binary):
            rehearse --criteria (a bound failed or names a figure the run lacks)
   6        bridge: the other bridge speaks another sample contract (refused peer)
   9        an injected --fault exit (tests)
-  128 + n  stopped by signal n (130 SIGINT, 143 SIGTERM), outputs written";
+  128 + n  stopped by signal n (130 SIGINT, 143 SIGTERM, 129 SIGHUP unless ignored as by
+           nohup), outputs written";
 
 /// The configuration file and the choices the command line overrides in it.
 #[derive(Args, Clone, Debug)]

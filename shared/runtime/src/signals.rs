@@ -1,4 +1,10 @@
-//! SIGINT / SIGTERM to a stop flag, so loops end cleanly with their outputs written.
+//! SIGINT / SIGTERM / SIGHUP to a stop flag, so loops end cleanly with their outputs written.
+//!
+//! SIGHUP (the terminal or the ssh session went away) stops a run like SIGTERM, unless the
+//! process started with it ignored (`nohup`), which is kept. A hung-up terminal fails every
+//! write with EIO, and Rust's `eprintln!` panics on that; so on SIGHUP the standard output and
+//! error that were terminals at [`install`] are pointed at /dev/null, and the run ends with its
+//! files written and exit 129 instead of a panic.
 //!
 //! The handler stores to an atomic and writes to an eventfd (both async-signal-safe). It is
 //! installed without SA_RESTART, so a blocking wait (ppoll in the IPC layer) returns EINTR and
@@ -15,23 +21,54 @@ static STOP: AtomicBool = AtomicBool::new(false);
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
 /// The eventfd made readable by a stop request (-1 until [`install`]).
 static STOP_FD: AtomicI32 = AtomicI32::new(-1);
+/// A caller's own descriptor written with the stop fd (-1: none; [`also_wake`]).
+static ALSO_WAKE_FD: AtomicI32 = AtomicI32::new(-1);
+/// /dev/null, opened at [`install`], for the terminals a SIGHUP leaves behind (-1: none).
+static DEV_NULL_FD: AtomicI32 = AtomicI32::new(-1);
+/// Bit 1 << fd for standard output (1) and error (2) when they were terminals at [`install`].
+static TTY_FDS: AtomicI32 = AtomicI32::new(0);
 
-/// Makes [`STOP_FD`] readable (async-signal-safe: one `write`; errno is kept).
+/// Makes [`STOP_FD`] (and [`ALSO_WAKE_FD`]) readable (async-signal-safe: a `write` each;
+/// errno is kept).
 fn ring_stop_fd() {
-    let fd = STOP_FD.load(Ordering::SeqCst);
-    if fd >= 0 {
-        let one: u64 = 1;
-        // SAFETY: write(2) on an eventfd with an 8-byte buffer; errno saved and restored, as a
-        // handler must not change it under the interrupted code.
-        unsafe {
-            let errno = *libc::__errno_location();
-            let _ = libc::write(fd, (&one as *const u64).cast(), 8);
-            *libc::__errno_location() = errno;
+    for fd in [STOP_FD.load(Ordering::SeqCst), ALSO_WAKE_FD.load(Ordering::SeqCst)] {
+        if fd >= 0 {
+            let one: u64 = 1;
+            // SAFETY: write(2) on an eventfd with an 8-byte buffer; errno saved and restored,
+            // as a handler must not change it under the interrupted code.
+            unsafe {
+                let errno = *libc::__errno_location();
+                let _ = libc::write(fd, (&one as *const u64).cast(), 8);
+                *libc::__errno_location() = errno;
+            }
+        }
+    }
+}
+
+/// Points the standard output and error that were terminals at /dev/null (async-signal-safe:
+/// `dup2` only).
+fn leave_hung_up_terminal() {
+    let null = DEV_NULL_FD.load(Ordering::SeqCst);
+    let ttys = TTY_FDS.load(Ordering::SeqCst);
+    if null >= 0 {
+        for fd in [1, 2] {
+            if ttys & (1 << fd) != 0 {
+                // SAFETY: dup2 of our own /dev/null descriptor over a standard descriptor;
+                // errno kept as above.
+                unsafe {
+                    let errno = *libc::__errno_location();
+                    libc::dup2(null, fd);
+                    *libc::__errno_location() = errno;
+                }
+            }
         }
     }
 }
 
 extern "C" fn on_signal(sig: libc::c_int) {
+    if sig == libc::SIGHUP {
+        leave_hung_up_terminal();
+    }
     if STOP.swap(true, Ordering::SeqCst) {
         // Second signal: fall back to the default action on the next one.
         // SAFETY: signal() is async-signal-safe.
@@ -43,7 +80,8 @@ extern "C" fn on_signal(sig: libc::c_int) {
     ring_stop_fd();
 }
 
-/// Installs the handler for SIGINT and SIGTERM (idempotent), and creates the stop eventfd.
+/// Installs the handler for SIGINT, SIGTERM and (unless ignored) SIGHUP (idempotent), and
+/// creates the stop eventfd.
 pub fn install() {
     if STOP_FD.load(Ordering::SeqCst) < 0 {
         // SAFETY: eventfd(2) with valid flags; a failure leaves -1 (waits then rely on EINTR).
@@ -55,8 +93,19 @@ pub fn install() {
         if stop_requested() {
             ring_stop_fd();
         }
+        // SAFETY: open(2) of a constant path; isatty(3) on the standard descriptors.
+        unsafe {
+            let null = libc::open(c"/dev/null".as_ptr(), libc::O_WRONLY | libc::O_CLOEXEC);
+            if null >= 0 && DEV_NULL_FD.compare_exchange(-1, null, Ordering::SeqCst, Ordering::SeqCst).is_err() {
+                libc::close(null);
+            }
+            TTY_FDS.store([1, 2].iter().filter(|&&fd| libc::isatty(fd) == 1).fold(0, |bits, fd| bits | (1 << fd)), Ordering::SeqCst);
+        }
     }
-    for sig in [libc::SIGINT, libc::SIGTERM] {
+    for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+        if sig == libc::SIGHUP && ignored(sig) {
+            continue; // nohup: the caller asked for the run to outlive the terminal
+        }
         // SAFETY: a zeroed sigaction with a valid handler and an empty mask is well formed.
         unsafe {
             let mut action: libc::sigaction = std::mem::zeroed();
@@ -68,7 +117,25 @@ pub fn install() {
     }
 }
 
-/// True once SIGINT or SIGTERM arrived.
+/// Whether `sig`'s disposition is SIG_IGN (inherited over exec, as `nohup` sets it).
+fn ignored(sig: libc::c_int) -> bool {
+    // SAFETY: sigaction with a null new action only reads the current one.
+    unsafe {
+        let mut old: libc::sigaction = std::mem::zeroed();
+        libc::sigaction(sig, std::ptr::null(), &mut old) == 0 && old.sa_sigaction == libc::SIG_IGN
+    }
+}
+
+/// Also makes `fd` (an eventfd the caller owns and keeps open) readable on a stop request, for
+/// a loop that waits on its own descriptor rather than [`stop_fd`].
+pub fn also_wake(fd: RawFd) {
+    ALSO_WAKE_FD.store(fd, Ordering::SeqCst);
+    if stop_requested() {
+        ring_stop_fd();
+    }
+}
+
+/// True once SIGINT, SIGTERM or SIGHUP arrived.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
@@ -79,7 +146,7 @@ pub fn stop_signal() -> i32 {
 }
 
 /// The exit code of a process stopped by a signal: 128 + its number (130 for SIGINT, 143 for
-/// SIGTERM), the shell's convention; 130 when the stop was requested without one.
+/// SIGTERM, 129 for SIGHUP), the shell's convention; 130 when the stop was requested without one.
 pub fn exit_code() -> u8 {
     match stop_signal() {
         sig if sig > 0 => (128 + sig).min(255) as u8,
