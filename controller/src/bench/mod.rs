@@ -876,7 +876,7 @@ fn ipm_tables(s: &mut String, r: &BenchReport) {
         }
     }
     if !r.ipm_kernels_ns.is_empty() {
-        let _ = writeln!(s, "\nipm kernels on 17 x 17 (ns per call, fastest batch)");
+        let _ = writeln!(s, "\nipm kernels on 17 x 17, or K x K where named (ns per call, fastest batch)");
         for k in &r.ipm_kernels_ns {
             let _ = writeln!(s, "  {:<34} {:>9.1}", k.kernel, k.ns);
         }

@@ -1,5 +1,5 @@
-//! The dense kernels timed one by one on 17 x 17 (vertex-block) matrices, for `controller
-//! bench` (`ipm_kernels_ns`), compiled with AVX2 when the processor has it, as the solver's
+//! The dense kernels timed one by one on 17 x 17 (vertex-block) matrices, and some at the
+//! lifted formulation's block sizes 12 and 10, for `controller bench` (`ipm_kernels_ns`), compiled with AVX2 when the processor has it, as the solver's
 //! iteration is.
 
 use std::hint::black_box;
@@ -124,5 +124,35 @@ fn timings(calls: usize, batches: usize) -> Vec<(&'static str, f64)> {
     timed!(out, calls, batches, "max_step (binding: exact bound)", {
         black_box(max_step::<D>(black_box(&s), &dm, &u, 1e6, 1e-3, &mut w1, &mut w2, &mut w3));
     });
+    // The block sizes of the lifted formulation (docs/measurements.md): its shared block (12)
+    // and a vertex block (10), in the same storage, to weigh smaller blocks against 17.
+    macro_rules! at_size {
+        ($k:literal) => {{
+            let s = pseudo_random_pd($k, 3);
+            let z = pseudo_random_pd($k, 4);
+            timed!(out, calls, batches, concat!("chol_axpy2 K=", stringify!($k)), {
+                black_box(chol_axpy2::<$k>(black_box(&s), &zero, 0.0, &mut u, black_box(&z), &zero, 0.0, &mut u2));
+            });
+            timed!(out, calls, batches, concat!("matmul K=", stringify!($k)), {
+                matmul::<$k>(black_box(&s), &z, &mut o);
+                black_box(&o);
+            });
+            timed!(out, calls, batches, concat!("tridiagonalize K=", stringify!($k)), {
+                t = s;
+                tridiagonalize::<$k>(black_box(&mut t), &mut diag, &mut off);
+                black_box(&diag);
+            });
+            let mut dm = pseudo_random_pd($k, 4);
+            for k in 0..DD {
+                dm[k] = -dm[k] + 0.3 * s[k];
+            }
+            chol_axpy::<$k>(&s, &zero, 0.0, &mut u);
+            timed!(out, calls, batches, concat!("max_step K=", stringify!($k)), {
+                black_box(max_step::<$k>(black_box(&s), &dm, &u, 1e6, 1e-3, &mut w1, &mut w2, &mut w3));
+            });
+        }};
+    }
+    at_size!(12);
+    at_size!(10);
     out
 }
