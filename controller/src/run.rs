@@ -63,7 +63,8 @@ pub struct RunOptions {
 pub enum RunEnd {
     /// The plant's FINAL sample was answered.
     Completed,
-    /// SIGINT / SIGTERM / SIGHUP (also when the plant's ABORTED final came first).
+    /// SIGINT / SIGTERM / SIGHUP (also when the stop came before it took the plant's ABORTED
+    /// final, which the same stop, forwarded by rehearse, makes the plant send).
     Interrupted,
     /// The plant vanished and did not come back within the timeout.
     PlantLost,

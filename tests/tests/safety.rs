@@ -982,17 +982,11 @@ fn wait_limited(what: &str, child: &mut std::process::Child, limit: Duration) ->
     }
 }
 
-/// The ssh session of a long rehearsal drops: its terminal hangs up (every write to it fails
-/// with EIO from then on) and SIGHUP comes. The rehearsal stops as on SIGTERM, with its
-/// outputs written, its processes stopped the same way, and exit 129; it used to die of the
-/// signal with no `summary.json`.
-#[test]
-fn a_hangup_stops_a_rehearsal_with_its_outputs_written_although_its_terminal_is_gone() {
-    use std::os::fd::{FromRawFd, OwnedFd};
+/// A pseudo-terminal (master, slave), both ends close-on-exec from their creation: a process
+/// that inherited the master, this test's or another test's, would keep it from hanging up.
+fn pseudo_terminal() -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
+    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
     use std::os::unix::fs::OpenOptionsExt;
-    let dir = TempDir::new("hangup");
-    // the terminal: a pseudo-terminal, both ends close-on-exec from their creation (a process
-    // that inherited the master, this test's or another test's, would keep it from hanging up)
     // SAFETY: posix_openpt with valid flags; the descriptor is owned once
     let master = unsafe { libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY | libc::O_CLOEXEC) };
     assert!(master >= 0, "posix_openpt: {}", std::io::Error::last_os_error());
@@ -1000,31 +994,69 @@ fn a_hangup_stops_a_rehearsal_with_its_outputs_written_although_its_terminal_is_
     let mut name = [0 as libc::c_char; 128];
     // SAFETY: grantpt/unlockpt/ptsname_r on our own master with a buffer of the given size
     unsafe {
-        use std::os::fd::AsRawFd;
         assert!(libc::grantpt(master.as_raw_fd()) == 0 && libc::unlockpt(master.as_raw_fd()) == 0);
         assert_eq!(libc::ptsname_r(master.as_raw_fd(), name.as_mut_ptr(), name.len()), 0);
     }
     // SAFETY: ptsname_r wrote a NUL-terminated name into the buffer
     let name = unsafe { std::ffi::CStr::from_ptr(name.as_ptr()) }.to_str().unwrap().to_string();
     let slave: OwnedFd = std::fs::OpenOptions::new().read(true).write(true).custom_flags(libc::O_NOCTTY).open(&name).unwrap().into();
-    let mut c = with_sighup(command("rehearse"), libc::SIG_DFL);
+    (master, slave)
+}
+
+/// A long realtime rehearsal writing to a terminal, started with SIGHUP's disposition
+/// `sighup`; once it runs, the terminal hangs up (every write to it fails with EIO from then
+/// on) and `signal` comes (the kernel's order). Returns its exit status, how long it took to
+/// stop, and its summary.
+fn rehearsal_whose_terminal_hangs_up(dir: &TempDir, sighup: libc::sighandler_t, signal: i32) -> (std::process::ExitStatus, Duration, Value) {
+    let (master, slave) = pseudo_terminal();
+    let mut c = with_sighup(command("rehearse"), sighup);
     c.args(["--no-plots", "--solver", "ipm", "--prefix", &unique_prefix("hup"), "--mode", "realtime", "--duration", "600"]).arg("--out").arg(dir.join("run"));
     c.stdin(std::process::Stdio::null()).stdout(slave.try_clone().unwrap()).stderr(slave);
     let mut child = c.spawn().unwrap();
     testkit::wait_for_lines(&dir.join("run/controller/trajectory.csv"), 4, Duration::from_secs(120));
-    // the terminal hangs up, then the signal comes (the kernel's order)
     drop(master);
     // SAFETY: kill on our own, not yet reaped child
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGHUP) };
+    unsafe { libc::kill(child.id() as libc::pid_t, signal) };
     let t0 = Instant::now();
-    let status = wait_limited("rehearse after SIGHUP", &mut child, Duration::from_secs(60));
-    // None: killed by the signal (no handler); 101: a panic writing to the hung-up terminal
-    assert_eq!(status.code(), Some(129), "{status:?}");
-    assert!(t0.elapsed() < Duration::from_secs(15), "stopping took {:?}", t0.elapsed());
-    let s = read_json(&dir.join("run/summary.json"));
-    assert_eq!(s["exit_codes"], serde_json::json!({"plant": 129, "controller": 129}), "{s}");
-    assert_eq!(s["outcomes"], serde_json::json!({"plant": "interrupted", "controller": "interrupted"}), "{s}");
+    let status = wait_limited("rehearse after its terminal hung up", &mut child, Duration::from_secs(60));
+    let took = t0.elapsed();
+    let summary = read_json(&dir.join("run/summary.json"));
     assert_outputs_parseable(&dir.join("run"));
+    (status, took, summary)
+}
+
+/// The plant was stopped by the forwarded `code` (128 + signal); the controller too, or it
+/// took the plant's ABORTED final, sent on that same stop, first (then it ended
+/// `plant_aborted`, exit 4).
+fn assert_both_stopped(s: &Value, code: i32) {
+    assert_eq!((s["exit_codes"]["plant"].as_i64(), &s["outcomes"]["plant"]), (Some(code as i64), &Value::from("interrupted")), "{s}");
+    let controller = (s["exit_codes"]["controller"].as_i64(), s["outcomes"]["controller"].as_str());
+    assert!(matches!(controller, (Some(c), Some("interrupted")) if c == code as i64) || controller == (Some(4), Some("plant_aborted")), "{s}");
+}
+
+/// The ssh session of a long rehearsal drops: its terminal hangs up and SIGHUP comes. The
+/// rehearsal stops as on SIGTERM, with its outputs written, its processes stopped the same
+/// way, and exit 129; it used to die of the signal with no `summary.json` (and, with SIGHUP
+/// handled but the terminal kept, exit 101: a panic writing to it).
+#[test]
+fn a_hangup_stops_a_rehearsal_with_its_outputs_written_although_its_terminal_is_gone() {
+    let dir = TempDir::new("hangup");
+    let (status, took, s) = rehearsal_whose_terminal_hangs_up(&dir, libc::SIG_DFL, libc::SIGHUP);
+    assert_eq!(status.code(), Some(129), "{status:?}");
+    assert!(took < Duration::from_secs(15), "stopping took {took:?}");
+    assert_both_stopped(&s, 129);
+}
+
+/// SIGHUP ignored (`trap '' HUP`, or `nohup` with a terminal left as output), the session
+/// drops, and later SIGTERM comes: the stop must not panic writing to the hung-up terminal
+/// (it did: exit 101 with no `summary.json`); exit 143 with every output written.
+#[test]
+fn a_stop_after_an_ignored_hangup_does_not_write_to_the_dead_terminal() {
+    let dir = TempDir::new("hupign");
+    let (status, took, s) = rehearsal_whose_terminal_hangs_up(&dir, libc::SIG_IGN, libc::SIGTERM);
+    assert_eq!(status.code(), Some(143), "{status:?}");
+    assert!(took < Duration::from_secs(15), "stopping took {took:?}");
+    assert_both_stopped(&s, 143);
 }
 
 /// A process started with SIGHUP ignored (`nohup`) keeps it ignored: a controller waiting for

@@ -4,7 +4,8 @@
 //! process started with it ignored (`nohup`), which is kept. A hung-up terminal fails every
 //! write with EIO, and Rust's `eprintln!` panics on that; so on SIGHUP the standard output and
 //! error that were terminals at [`install`] are pointed at /dev/null, and the run ends with its
-//! files written and exit 129 instead of a panic.
+//! files written and exit 129 instead of a panic. Any other stop signal does the same for a
+//! terminal that has hung up (SIGHUP ignored, then the session went away, then SIGTERM).
 //!
 //! The handler stores to an atomic and writes to an eventfd (both async-signal-safe). It is
 //! installed without SA_RESTART, so a blocking wait (ppoll in the IPC layer) returns EINTR and
@@ -45,30 +46,35 @@ fn ring_stop_fd() {
     }
 }
 
-/// Points the standard output and error that were terminals at /dev/null (async-signal-safe:
-/// `dup2` only).
-fn leave_hung_up_terminal() {
+/// Points the standard output and error that were terminals at /dev/null: all of them on
+/// SIGHUP (`all`), else those whose terminal has hung up (an ioctl on one fails with EIO).
+/// Async-signal-safe: `ioctl` and `dup2` only, errno kept.
+fn leave_hung_up_terminal(all: bool) {
     let null = DEV_NULL_FD.load(Ordering::SeqCst);
     let ttys = TTY_FDS.load(Ordering::SeqCst);
-    if null >= 0 {
+    if null < 0 {
+        return;
+    }
+    // SAFETY: errno read and restored around system calls on our own standard descriptors
+    // and /dev/null descriptor; TIOCGPGRP writes one pid_t into `pgrp`.
+    unsafe {
+        let errno = *libc::__errno_location();
         for fd in [1, 2] {
-            if ttys & (1 << fd) != 0 {
-                // SAFETY: dup2 of our own /dev/null descriptor over a standard descriptor;
-                // errno kept as above.
-                unsafe {
-                    let errno = *libc::__errno_location();
-                    libc::dup2(null, fd);
-                    *libc::__errno_location() = errno;
-                }
+            if ttys & (1 << fd) == 0 {
+                continue;
+            }
+            let mut pgrp: libc::pid_t = 0;
+            let hung_up = libc::ioctl(fd, libc::TIOCGPGRP, &mut pgrp) == -1 && *libc::__errno_location() == libc::EIO;
+            if all || hung_up {
+                libc::dup2(null, fd);
             }
         }
+        *libc::__errno_location() = errno;
     }
 }
 
 extern "C" fn on_signal(sig: libc::c_int) {
-    if sig == libc::SIGHUP {
-        leave_hung_up_terminal();
-    }
+    leave_hung_up_terminal(sig == libc::SIGHUP);
     if STOP.swap(true, Ordering::SeqCst) {
         // Second signal: fall back to the default action on the next one.
         // SAFETY: signal() is async-signal-safe.
