@@ -28,6 +28,9 @@ pub enum CertError {
     NotADirectory(PathBuf),
     #[error("{option}: {what}")]
     Bad { option: &'static str, what: String },
+    /// A certificate or key file that could not be read (the message names its option).
+    #[error("{0}")]
+    Unreadable(String),
     #[error("making the certificate {what}: {source}")]
     Rcgen { what: String, source: rcgen::Error },
 }
@@ -92,9 +95,9 @@ impl Ca {
 
     /// An existing CA (rotation of the bridges' certificates under the same CA).
     pub fn load(cert_path: &Path, key_path: &Path) -> Result<Ca, CertError> {
-        let cert_pem = String::from_utf8(crate::tls::read_pem_file("--ca-cert", cert_path, false).map_err(|e| CertError::Bad { option: "--ca-cert", what: e.to_string() })?)
+        let cert_pem = String::from_utf8(crate::tls::read_pem_file("--ca-cert", cert_path, false).map_err(|e| CertError::Unreadable(e.to_string()))?)
             .map_err(|_| CertError::Bad { option: "--ca-cert", what: format!("{}: not text", cert_path.display()) })?;
-        let key_pem = String::from_utf8(crate::tls::read_pem_file("--ca-key", key_path, true).map_err(|e| CertError::Bad { option: "--ca-key", what: e.to_string() })?)
+        let key_pem = String::from_utf8(crate::tls::read_pem_file("--ca-key", key_path, true).map_err(|e| CertError::Unreadable(e.to_string()))?)
             .map_err(|_| CertError::Bad { option: "--ca-key", what: format!("{}: not text", key_path.display()) })?;
         let key = KeyPair::from_pem(&key_pem).map_err(|e| CertError::Bad { option: "--ca-key", what: format!("{}: {e}", key_path.display()) })?;
         let issuer = Issuer::from_ca_cert_pem(&cert_pem, key).map_err(|e| CertError::Bad { option: "--ca-cert", what: format!("{}: {e}", cert_path.display()) })?;
@@ -163,22 +166,20 @@ pub fn generate(r: &Request) -> Result<Written, CertError> {
         files.push((if side == Side::PlantSide { "plant-side.pem" } else { "controller-side.pem" }, 0o644));
         files.push((if side == Side::PlantSide { "plant-side.key" } else { "controller-side.key" }, 0o600));
     }
-    // all checks before the first write: nothing that exists is touched
-    match std::fs::metadata(&r.out) {
+    // all checks, and the certificates made, before the first write: nothing that exists is
+    // touched, and a refused request (an unreadable --ca-cert) leaves no folder behind
+    let make_out = match std::fs::metadata(&r.out) {
         Ok(m) if !m.is_dir() => return Err(CertError::NotADirectory(r.out.clone())),
-        Ok(_) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&r.out).map_err(|source| CertError::Io { path: r.out.clone(), source })?;
-        }
+        Ok(_) => false,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => true,
         Err(source) => return Err(CertError::Io { path: r.out.clone(), source }),
-    }
+    };
     for (f, _) in &files {
         let p = r.out.join(f);
         if p.symlink_metadata().is_ok() {
             return Err(CertError::Exists(p));
         }
     }
-
     let ca = match &r.ca {
         Some((cert, key)) => Ca::load(cert, key)?,
         None => Ca::new(&format!("labmate-{}-ca", r.name), Validity::days_from_now(r.ca_days))?,
@@ -186,6 +187,9 @@ pub fn generate(r: &Request) -> Result<Written, CertError> {
     let leaf = Validity::days_from_now(r.days);
     let plant = ca.issue(&common_name(&r.name, Side::PlantSide), leaf)?;
     let controller = ca.issue(&common_name(&r.name, Side::ControllerSide), leaf)?;
+    if make_out {
+        std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&r.out).map_err(|source| CertError::Io { path: r.out.clone(), source })?;
+    }
     let mut contents: Vec<(&str, u32, String)> = vec![("ca.pem", 0o644, ca.cert_pem.clone())];
     if r.ca.is_none() {
         contents.push(("ca.key", 0o600, ca.issuer.key().serialize_pem()));
@@ -216,4 +220,25 @@ pub fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), CertError> 
     })?;
     f.write_all(bytes).map_err(io)?;
     f.sync_all().map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A request refused for its CA files leaves no `--out` folder behind; a good one makes it.
+    #[test]
+    fn a_refused_request_leaves_no_folder_and_a_good_one_makes_it() {
+        let base = std::env::temp_dir().join(format!("labmate-gen-certs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        std::fs::create_dir_all(&base).unwrap();
+        let out = base.join("certs");
+        let refused = Request { out: out.clone(), name: "t".into(), days: 30, ca_days: 300, ca: Some((base.join("no-ca.pem"), base.join("no-ca.key"))) };
+        assert!(generate(&refused).is_err());
+        assert!(!out.exists(), "a refused request made {}", out.display());
+        let written = generate(&Request { ca: None, ..refused }).unwrap();
+        assert_eq!(written.len(), 6);
+        assert!(written.iter().all(|(p, _)| p.starts_with(&out) && p.is_file()));
+        std::fs::remove_dir_all(&base).unwrap();
+    }
 }
