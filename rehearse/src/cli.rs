@@ -188,7 +188,7 @@ impl Cli {
 
 /// Why the path given as `option` cannot be passed on as text, if it cannot.
 pub(crate) fn not_utf8(option: &str, path: &std::path::Path) -> Option<String> {
-    path.to_str().is_none().then(|| format!("{option} {}: is not UTF-8; give a path in UTF-8", path.display()))
+    path.to_str().is_none().then(|| format!("{option}: {} is not UTF-8 (rehearse passes its paths on to its processes as text); give a path in UTF-8", path.display()))
 }
 
 /// The configuration as the children will resolve it (checked here first for a clean exit 2).
