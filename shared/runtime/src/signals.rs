@@ -82,7 +82,8 @@ extern "C" fn on_signal(sig: libc::c_int) {
             libc::signal(sig, libc::SIG_DFL);
         }
     }
-    SIGNAL.store(sig, Ordering::SeqCst);
+    // the first signal names the stop (a terminal's SIGHUP just after a Ctrl-C is no new one)
+    let _ = SIGNAL.compare_exchange(0, sig, Ordering::SeqCst, Ordering::SeqCst);
     ring_stop_fd();
 }
 
@@ -146,7 +147,7 @@ pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
-/// The signal that requested the stop (0 if none).
+/// The first signal that requested the stop (0 if none).
 pub fn stop_signal() -> i32 {
     SIGNAL.load(Ordering::SeqCst)
 }
