@@ -9,6 +9,10 @@
 //! security: the TLS material and its checks ([`tls`]), certificate generation ([`certs`]) and
 //! the count of refused peers ([`refusals`]).
 #[cfg(feature = "zenoh")]
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 pub mod certs;
 pub mod exit;
 pub mod local;

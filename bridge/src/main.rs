@@ -30,6 +30,10 @@
 //! The binary's own modules: the command line (`cli`), its validation into [`settings::Settings`]
 //! (`settings`), the forwarding loop (`forward`).
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 mod cli;
 mod forward;
 mod settings;

@@ -4,6 +4,10 @@
 //! (campaigns, replay). The controller process itself (`controller run`) and `controller
 //! bench` are the binary's own modules (`src/run.rs`, `src/bench/`), not part of this face.
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 pub mod assurance;
 pub mod async_law;
 pub mod campaign;

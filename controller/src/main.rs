@@ -4,6 +4,10 @@
 //! controller process of the two-process loop), `replay` (a recording through this build's law),
 //! `print-config`.
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 mod bench;
 mod run;
 

@@ -5,6 +5,10 @@
 //! * [`schedule`]: the realtime period schedule and absolute sleep.
 //! * [`run`]: the lockstep and realtime loops around them.
 //! * [`log`], [`summary`]: `plant.csv` (row by row), `summary.json`, histograms.
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 pub mod counts;
 pub mod log;
 pub mod model;

@@ -10,6 +10,10 @@
 //! output directory exists; `summary.json` is also rewritten every 50 periods, so a killed
 //! plant leaves a recent one with `outcome: "running"`).
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};

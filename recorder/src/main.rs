@@ -6,6 +6,10 @@
 //! could not be written: the message names it, what was written stays readable); 2 bad input;
 //! 128 + signal when stopped by SIGINT/SIGTERM/SIGHUP (the file is finished first).
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 mod host;
 mod tap;
 

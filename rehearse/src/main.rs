@@ -17,6 +17,10 @@
 //! outputs are missing); 2 bad input (rejected here, or by a process: exit 2); 128 + signal
 //! when stopped by SIGINT / SIGTERM.
 
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
+#[macro_use]
+extern crate runtime;
+
 mod args;
 mod campaign;
 mod cli;

@@ -1059,6 +1059,56 @@ fn a_stop_after_an_ignored_hangup_does_not_write_to_the_dead_terminal() {
     assert_both_stopped(&s, 143);
 }
 
+/// Standard output and error into a pipe whose reader went away (`rehearse 2>&1 | head -1`):
+/// every later message fails with EPIPE. That used to panic (exit 101, no `summary.json`, the
+/// children stopped mid-run); now the messages are dropped, the run goes on, and a SIGTERM
+/// stops it as usual, every output written. The same for `controller run` alone.
+#[test]
+fn a_log_pipe_whose_reader_went_away_loses_no_output() {
+    use std::io::BufRead;
+    let dir = TempDir::new("epipe");
+    for bin in ["rehearse", "controller"] {
+        let out = dir.join(bin);
+        let mut c = match bin {
+            "rehearse" => {
+                let mut c = command("rehearse");
+                c.args(["--no-plots", "--solver", "ipm", "--prefix", &unique_prefix("epp"), "--mode", "realtime", "--duration", "600"]).arg("--out").arg(&out);
+                c
+            }
+            _ => controller_cmd(&unique_prefix("epp"), &out, &["--plant-timeout-s", "60"]),
+        };
+        let (reader, writer) = std::io::pipe().unwrap();
+        c.stdout(writer.try_clone().unwrap()).stderr(writer);
+        let mut child = c.spawn().unwrap();
+        drop(c); // the parent's copies of the write end
+        // `head -1`: one line, then the reader is gone
+        let mut first = String::new();
+        std::io::BufReader::new(reader).read_line(&mut first).unwrap();
+        let marker = if bin == "rehearse" { out.join("controller/trajectory.csv") } else { out.join("trajectory.csv") };
+        let rows = if bin == "rehearse" { 4 } else { 1 };
+        let t0 = Instant::now();
+        while std::fs::read_to_string(&marker).map_or(0, |t| t.lines().count()) < rows {
+            // it used to die at its next message
+            assert!(child.try_wait().unwrap().is_none(), "{bin} ended after its log reader went away (first line: {first:?})");
+            assert!(t0.elapsed() < Duration::from_secs(120), "{} did not reach {rows} lines", marker.display());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_secs(1));
+        assert!(child.try_wait().unwrap().is_none(), "{bin} ended after its log reader went away (first line: {first:?})");
+        // SAFETY: kill on our own, not yet reaped child
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        let status = wait_limited(&format!("{bin} after SIGTERM"), &mut child, Duration::from_secs(60));
+        assert_eq!(status.code(), Some(143), "{bin}: {status:?}");
+        let s = read_json(&out.join("summary.json"));
+        if bin == "rehearse" {
+            assert_both_stopped(&s, 143);
+        } else {
+            assert_eq!(s["outcome"], "interrupted", "{s}");
+        }
+        assert_outputs_parseable(&out);
+    }
+}
+
 /// A process started with SIGHUP ignored (`nohup`) keeps it ignored: a controller waiting for
 /// its plant outlives a SIGHUP; without `nohup` the SIGHUP stops it at once with 129.
 #[test]

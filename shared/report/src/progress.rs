@@ -3,7 +3,7 @@
 //! line every [`LINE_EVERY`] and one at the end; nothing when quiet. Safe to update from several
 //! threads (the campaign's rayon workers).
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write as _};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -87,7 +87,8 @@ impl Meter {
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
             if last.elapsed() >= LINE_EVERY {
                 *last = Instant::now();
-                eprintln!("{}", self.line(done, &message()));
+                // never a panic on a closed or hung-up standard error (runtime::eprintln!)
+                let _ = writeln!(std::io::stderr().lock(), "{}", self.line(done, &message()));
             }
         }
     }
@@ -106,7 +107,7 @@ impl Meter {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
         } else if self.last_line.is_some() {
-            eprintln!("{}", self.line(self.done.load(Ordering::Relaxed), message));
+            let _ = writeln!(std::io::stderr().lock(), "{}", self.line(self.done.load(Ordering::Relaxed), message));
         }
     }
 }

@@ -3,6 +3,29 @@
 //! run reads and writes, a writer thread, rate-limited logs, network namespaces for two-host
 //! tests, fault-injection options, systemd notifications, a counting allocator, and what every
 //! command line shares (choice parsers, the exit-code list).
+/// `eprintln!` and `eprint!` that never panic. std's panic when standard error cannot be
+/// written (a pipe whose reader went away, as in `2>&1 | head -1`, or a terminal that hung
+/// up), and that panic ended a run before its outputs were written. A message that nobody can
+/// read is dropped instead. Each crate that prints takes them with
+/// `#[macro_use] extern crate runtime;` at its root, which shadows std's in all its modules
+/// (here, the definitions coming before the modules do).
+#[macro_export]
+macro_rules! eprintln {
+    ($($arg:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::writeln!(::std::io::stderr().lock(), $($arg)*);
+    }};
+}
+
+/// See [`eprintln!`].
+#[macro_export]
+macro_rules! eprint {
+    ($($arg:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::write!(::std::io::stderr().lock(), $($arg)*);
+    }};
+}
+
 pub mod alloc_count;
 pub mod background;
 pub mod cli;
