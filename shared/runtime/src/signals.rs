@@ -2,7 +2,8 @@
 //!
 //! SIGHUP (the terminal or the ssh session went away) stops a run like SIGTERM, unless the
 //! process started with it ignored (`nohup`), which is kept. A hung-up terminal fails every
-//! write with EIO, and Rust's `eprintln!` panics on that; so on SIGHUP the standard output and
+//! write with EIO, and std's `println!` panics on that (this crate's `eprintln!` drops the
+//! message instead); so on SIGHUP the standard output and
 //! error that were terminals at [`install`] are pointed at /dev/null, and the run ends with its
 //! files written and exit 129 instead of a panic. Any other stop signal does the same for a
 //! terminal that has hung up (SIGHUP ignored, then the session went away, then SIGTERM).
