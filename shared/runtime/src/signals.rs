@@ -23,7 +23,7 @@ static STOP: AtomicBool = AtomicBool::new(false);
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
 /// The eventfd made readable by a stop request (-1 until [`install`]).
 static STOP_FD: AtomicI32 = AtomicI32::new(-1);
-/// A caller's own descriptor written with the stop fd (-1: none; [`also_wake`]).
+/// A duplicate of a caller's eventfd, written with the stop fd (-1: none; [`also_wake`]).
 static ALSO_WAKE_FD: AtomicI32 = AtomicI32::new(-1);
 /// /dev/null, opened at [`install`], for the terminals a SIGHUP leaves behind (-1: none).
 static DEV_NULL_FD: AtomicI32 = AtomicI32::new(-1);
@@ -134,10 +134,18 @@ fn ignored(sig: libc::c_int) -> bool {
     }
 }
 
-/// Also makes `fd` (an eventfd the caller owns and keeps open) readable on a stop request, for
-/// a loop that waits on its own descriptor rather than [`stop_fd`].
+/// Also makes the eventfd `fd` readable on a stop request, for a loop that waits on its own
+/// descriptor rather than [`stop_fd`]. The handler writes a duplicate of `fd` that is never
+/// closed: once the caller closes its own, a late signal must not write into a file that was
+/// opened under the same number meanwhile (a summary being written at exit).
 pub fn also_wake(fd: RawFd) {
-    ALSO_WAKE_FD.store(fd, Ordering::SeqCst);
+    // SAFETY: fcntl(F_DUPFD_CLOEXEC) on a descriptor the caller holds open; -1 on failure
+    let own = unsafe { libc::fcntl(fd, libc::F_DUPFD_CLOEXEC, 0) };
+    if own < 0 {
+        return; // the loop's waits still end by EINTR
+    }
+    // a duplicate made before stays open (never closed, for the reason above)
+    ALSO_WAKE_FD.store(own, Ordering::SeqCst);
     if stop_requested() {
         ring_stop_fd();
     }

@@ -64,3 +64,32 @@ fn a_stop_ends_a_long_spin_window_when_asked_to() {
     assert!(matches!(r, WaitResult::Interrupted), "{r:?}");
     assert!(t0.elapsed() < Duration::from_millis(500), "the spin went on for {:?}", t0.elapsed());
 }
+
+/// A loop's own eventfd given to `also_wake` is made readable by a stop request; once the loop
+/// has closed it and a file took its number (a summary written at exit), a late stop request
+/// writes nothing into that file.
+#[test]
+fn a_stop_never_writes_into_a_file_that_took_a_closed_wake_fd_number() {
+    use std::os::fd::AsRawFd;
+    signals::install();
+    // SAFETY: eventfd(2) with valid flags; the descriptor is ours until closed below
+    let wake = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
+    assert!(wake >= 0);
+    signals::also_wake(wake);
+    signals::request_stop();
+    let mut count = 0u64;
+    // SAFETY: an 8-byte read from our own eventfd into a u64
+    assert_eq!(unsafe { libc::read(wake, (&mut count as *mut u64).cast(), 8) }, 8, "the stop did not wake the loop's eventfd");
+    assert!(count > 0);
+    // SAFETY: our own descriptor, closed once
+    unsafe { libc::close(wake) };
+    let dir = testkit::TempDir::new("wakefd");
+    let file = std::fs::File::create(dir.join("summary.json")).unwrap();
+    // the file under the closed eventfd's number, as the next open would get it
+    // SAFETY: dup2 of our own open file onto a number we no longer use
+    assert_eq!(unsafe { libc::dup2(file.as_raw_fd(), wake) }, wake);
+    signals::request_stop();
+    // SAFETY: closing the duplicate we made
+    unsafe { libc::close(wake) };
+    assert_eq!(std::fs::metadata(dir.join("summary.json")).unwrap().len(), 0, "a stop wrote into the file");
+}
