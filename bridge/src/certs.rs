@@ -229,9 +229,7 @@ mod tests {
     /// A request refused for its CA files leaves no `--out` folder behind; a good one makes it.
     #[test]
     fn a_refused_request_leaves_no_folder_and_a_good_one_makes_it() {
-        let base = std::env::temp_dir().join(format!("labmate-gen-certs-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&base);
-        std::fs::create_dir_all(&base).unwrap();
+        let base = testkit::TempDir::new("gen-certs");
         let out = base.join("certs");
         let refused = Request { out: out.clone(), name: "t".into(), days: 30, ca_days: 300, ca: Some((base.join("no-ca.pem"), base.join("no-ca.key"))) };
         assert!(generate(&refused).is_err());
@@ -239,6 +237,5 @@ mod tests {
         let written = generate(&Request { ca: None, ..refused }).unwrap();
         assert_eq!(written.len(), 6);
         assert!(written.iter().all(|(p, _)| p.starts_with(&out) && p.is_file()));
-        std::fs::remove_dir_all(&base).unwrap();
     }
 }
