@@ -55,6 +55,8 @@ pub(super) struct Block {
     /// Factors of the trial point of the step (become us, uz when it is accepted).
     pub(super) us_t: Mat,
     pub(super) uz_t: Mat,
+    /// Whether the trial S and Z factored.
+    pub(super) trial_factored: (bool, bool),
     /// U_Z^-1 and its transpose, valid for this iteration when zinv_valid.
     pub(super) uzinv: Mat,
     pub(super) lzinv: Mat,
@@ -130,6 +132,7 @@ impl Block {
             uz: [0.0; DD],
             us_t: [0.0; DD],
             uz_t: [0.0; DD],
+            trial_factored: (true, true),
             uzinv: [0.0; DD],
             lzinv: [0.0; DD],
             zinv_valid: false,

@@ -6,6 +6,7 @@ use super::blocks::Block;
 use super::termination::Residuals;
 use super::kernels::*;
 use super::schur::SchurRhs;
+use super::team::{add_to, each_block_value, in_order, keep_block_value};
 use super::{IpmSolver, D, D0, D1, Mat, NV};
 use crate::problem::BlockLmi;
 
@@ -82,13 +83,18 @@ impl IpmSolver {
             mw2[i] = -w2[i];
         }
         let lmi = self.lmi.as_ref().expect("set up");
-        let mut q0 = 0.0;
-        for blk in self.blocks.iter_mut() {
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
             let d = blk.dim;
             Self::forward(lmi, blk.geo(), &blk.f0, &blk.kj, &mw2, 1.0, &mut blk.r0);
             by_dim!(d, mul_upper_full(&blk.uz, &blk.r0, &mut blk.t1));
             by_dim!(d, matmul(&blk.t1, &blk.usinv, &mut blk.t2));
-            q0 += by_dim!(d, mdot(&blk.t2, &blk.t2));
+            part.s[0] += by_dim!(d, mdot(&blk.t2, &blk.t2));
+            // The affine direction's share <R0, W(rz) - Z>, while R0 is at hand.
+            keep_block_value(part, blk, by_dim!(d, mdot_diff(&blk.r0, &blk.wrz, &blk.z)));
+        });
+        let mut q0 = 0.0;
+        for part in in_order(&self.parts) {
+            q0 += part.s[0];
         }
         let den = dotv(&self.c, &w1) + q0.max(0.0) + self.kappa / self.tau;
         TauRow { w1, w2, u, den }
@@ -105,28 +111,32 @@ impl IpmSolver {
             b1[i] = -r.fz[i] + rhs.a1[i] + r.rx[i];
         }
         let mut extra = r.rtau - kappa - dotv(&t.w2, &r.rx);
-        for blk in self.blocks.iter() {
-            extra += by_dim!(blk.dim, mdot_diff(&blk.r0, &blk.wrz, &blk.z));
+        // <R0, W(rz) - Z> of each block, from `eliminate_tau_row`.
+        for v in each_block_value(&self.parts) {
+            extra += v;
         }
         let mut dxa = [0.0; NV];
         let dtau_a = self.direction2(&b1, extra, t, &mut dxa);
         let dkappa_a = (-tau * kappa - kappa * dtau_a) / tau;
         let lmi = self.lmi.as_ref().expect("set up");
-        for blk in self.blocks.iter_mut() {
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
             let d = blk.dim;
             blk.primal_direction(lmi, &dxa, dtau_a, theta, true);
             by_dim!(d, matmul(&blk.z, &blk.ta, &mut blk.t1));
             by_dim!(d, neg_sub_sym(&blk.z, &blk.t1, &mut blk.dza));
-        }
+        });
         Affine { dtau: dtau_a, dkappa: dkappa_a }
     }
 
     /// sigma from mu after the affine step of length `alpha`.
     #[inline(always)]
-    pub(super) fn centring(&self, r: &Residuals, a: &Affine, alpha: f64, degree: f64) -> Centring {
+    pub(super) fn centring(&mut self, r: &Residuals, a: &Affine, alpha: f64, degree: f64) -> Centring {
         let mut mua = (self.tau + alpha * a.dtau) * (self.kappa + alpha * a.dkappa);
-        for blk in self.blocks.iter() {
-            mua += by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha));
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
+            keep_block_value(part, blk, by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha)));
+        });
+        for v in each_block_value(&self.parts) {
+            mua += v;
         }
         mua /= degree;
         let sigma = (mua / r.mu).clamp(0.0, 1.0).powi(3);
@@ -142,14 +152,19 @@ impl IpmSolver {
         let (tau, kappa, theta) = (self.tau, self.kappa, self.theta);
         let (sigma, eta) = (c.sigma, c.eta);
         let lmi = self.lmi.as_ref().expect("set up");
-        let mut frz = [0.0; NV];
-        let mut extra_r0 = 0.0;
-        for blk in self.blocks.iter_mut() {
+        let smu = sigma * r.mu;
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
             let d = blk.dim;
             by_dim!(d, matmul(&blk.dza, &blk.ta, &mut blk.t1));
-            by_dim!(d, combined_rhs(&blk.sinv, sigma * r.mu, &blk.z, &blk.t1, &mut blk.rzc));
-            Self::adjoint_add(lmi, blk, &blk.rzc, &mut frz);
-            extra_r0 += by_dim!(d, mdot_comb(&blk.r0, &blk.rzc, eta, &blk.wrz));
+            by_dim!(d, combined_rhs(&blk.sinv, smu, &blk.z, &blk.t1, &mut blk.rzc));
+            Self::adjoint_add(lmi, blk, &blk.rzc, &mut part.v);
+            part.s[0] += by_dim!(d, mdot_comb(&blk.r0, &blk.rzc, eta, &blk.wrz));
+        });
+        let mut frz = [0.0; NV];
+        let mut extra_r0 = 0.0;
+        for part in in_order(&self.parts) {
+            add_to(&mut frz, &part.v);
+            extra_r0 += part.s[0];
         }
         let rtau_c = sigma * r.mu - tau * kappa - a.dtau * a.dkappa;
         let mut b1 = [0.0; NV];
@@ -195,16 +210,22 @@ impl IpmSolver {
     #[inline(always)]
     fn dual_direction(&mut self, dx: &[f64; NV], dtau: f64, rz_scale: f64, with_residual: bool) -> ([f64; NV], f64) {
         let lmi = self.lmi.as_ref().expect("set up");
-        let mut rho1 = [0.0; NV];
-        let mut f0dz = 0.0;
-        for blk in self.blocks.iter_mut() {
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
             let d = blk.dim;
             blk.primal_direction(lmi, dx, dtau, rz_scale, false);
             by_dim!(d, matmul(&blk.z, &blk.t1, &mut blk.t2));
             by_dim!(d, sub_sym(&blk.rzc, &blk.t2, &mut blk.dz));
             if with_residual {
-                Self::adjoint_add(lmi, blk, &blk.dz, &mut rho1);
-                f0dz += Self::f0_dot(blk, &blk.dz);
+                Self::adjoint_add(lmi, blk, &blk.dz, &mut part.v);
+                part.s[0] += Self::f0_dot(blk, &blk.dz);
+            }
+        });
+        let mut rho1 = [0.0; NV];
+        let mut f0dz = 0.0;
+        if with_residual {
+            for part in in_order(&self.parts) {
+                add_to(&mut rho1, &part.v);
+                f0dz += part.s[0];
             }
         }
         (rho1, f0dz)

@@ -157,6 +157,7 @@ mod solver;
 mod start;
 mod step;
 mod structure;
+mod team;
 mod termination;
 #[cfg(test)]
 mod tests;

@@ -94,7 +94,7 @@ impl IpmSolver {
     }
 
     /// Forms the trial point of step alpha (x into `xt`, S into each block's `t1`) and factors
-    /// S and Z block by block; the first matrix that is not positive definite, as
+    /// S and Z of every block; the first matrix that is not positive definite, as
     /// 2 * block + (0 for S, 1 for Z). The new S is formed as F(x) + F0 tau + theta rz0 from
     /// the new (x, tau, theta), not as S + alpha dS, so that S - F(x) - F0 tau = theta rz0
     /// holds to rounding at the current scale (rounding drift from early, larger iterates
@@ -106,16 +106,20 @@ impl IpmSolver {
             xt[i] = self.x[i] + alpha * dir.dx[i];
         }
         let lmi = self.lmi.as_ref().expect("set up");
-        for (b, blk) in self.blocks.iter_mut().enumerate() {
+        let xt: &[f64; NV] = xt;
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
             let d = blk.dim;
             Self::forward(lmi, blk.geo(), &blk.f0, &blk.kj, xt, taut, &mut blk.t1);
             Self::sub_rz0(d, blk.rz0_iso, &blk.rz0, -thetat, &mut blk.t1);
-            let (ok_s, ok_z) = by_dim!(d, chol_axpy2(&blk.t1, &blk.ds, 0.0, &mut blk.us_t, &blk.z, &blk.dz, alpha, &mut blk.uz_t));
-            if !ok_s {
-                return Some(2 * b);
-            }
-            if !ok_z {
-                return Some(2 * b + 1);
+            blk.trial_factored = by_dim!(d, chol_axpy2(&blk.t1, &blk.ds, 0.0, &mut blk.us_t, &blk.z, &blk.dz, alpha, &mut blk.uz_t));
+        });
+        // Every block is factored (the blocks after a failure too, so that the tasks are
+        // independent); the first failure in block order is reported.
+        for (b, blk) in self.blocks.iter().enumerate() {
+            match blk.trial_factored {
+                (false, _) => return Some(2 * b),
+                (true, false) => return Some(2 * b + 1),
+                (true, true) => {}
             }
         }
         None

@@ -200,3 +200,55 @@ fn an_iteration_starts_only_if_it_is_expected_to_end_within_the_limit() {
     // a pre-empted iteration (seconds) stops the run, and nothing overflows
     assert!(!another_iteration_fits(us(100), Duration::MAX, us(900)));
 }
+
+/// A sequence of related problems (each vertex count, the data drifting as along a closed
+/// loop), solved warm one after another by `a` and `b`: both give the same bits.
+fn assert_same_solves(a: &mut IpmSolver, b: &mut IpmSolver) {
+    use crate::solver::LmiSolver;
+    for nv in 1..=4 {
+        for k in 0..12 {
+            let mut d = crate::problem::tests::sample_data(nv);
+            let s = 1.0 - 0.07 * k as f64;
+            d.e *= s * s;
+            d.u_tilde_max = 3.0 + 0.1 * k as f64;
+            let (ra, rb) = (a.solve(&d, None), b.solve(&d, None));
+            assert_eq!((ra.status, ra.iterations), (rb.status, rb.iterations), "{nv} vertices, problem {k}");
+            for (i, (xa, xb)) in ra.x.iter().zip(&rb.x).enumerate() {
+                assert_eq!(xa.to_bits(), xb.to_bits(), "{nv} vertices, problem {k}, x[{i}]: {xa} vs {xb}");
+            }
+        }
+    }
+}
+
+/// The worker thread shares the work, not the arithmetic: every sum over the blocks is formed
+/// in block order whoever computed the terms, so the results are the same bits.
+#[test]
+fn the_worker_thread_gives_the_same_bits() {
+    let mut single = IpmSolver::default();
+    let mut team = IpmSolver::new(IpmSettings { worker_thread: true, ..IpmSettings::default() });
+    assert_same_solves(&mut single, &mut team);
+    let two_cpus = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    assert_eq!(team.has_worker(), two_cpus, "a worker exactly when the thread may use two CPUs");
+    assert!(!single.has_worker());
+}
+
+/// A thread allowed one CPU (a controller pinned with --cpu) gets no worker, which would
+/// only compete with it for that CPU, and solves as before.
+#[test]
+fn a_thread_pinned_to_one_cpu_solves_without_a_worker() {
+    std::thread::spawn(|| {
+        // SAFETY: a zeroed cpu_set_t is an empty set; CPU_SET and sched_setaffinity on the
+        // calling thread with that set's size.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(libc::sched_getcpu().max(0) as usize, &mut set);
+            assert_eq!(libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set), 0, "pin the test thread");
+        }
+        let mut single = IpmSolver::default();
+        let mut team = IpmSolver::new(IpmSettings { worker_thread: true, ..IpmSettings::default() });
+        assert_same_solves(&mut single, &mut team);
+        assert!(!team.has_worker());
+    })
+    .join()
+    .expect("the pinned thread's checks");
+}
