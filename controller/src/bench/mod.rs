@@ -12,8 +12,10 @@
 //!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking, and
 //!   blocking paced at 1 kHz like the paced iceoryx2 rows) as the baseline;
 //! - with the IPM among the solvers: `ipm_warm_cold` (the raw solve, cold against warm
-//!   starts, on the same states), `ipm_phases_us` (where a solve's time goes, phase by phase,
-//!   and the caller's verification) and `ipm_kernels_ns` (its dense kernels one by one).
+//!   starts, on the same states; on the default problem also warm without refinement and
+//!   warm with the worker thread), `ipm_phases_us` (where a solve's time goes, phase by
+//!   phase, and the caller's verification; on the default problem with and without the
+//!   worker thread) and `ipm_kernels_ns` (its dense kernels one by one).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
