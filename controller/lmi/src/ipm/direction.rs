@@ -6,7 +6,7 @@ use super::blocks::Block;
 use super::termination::Residuals;
 use super::kernels::*;
 use super::schur::SchurRhs;
-use super::team::{add_to, each_block_value, in_order, keep_block_value};
+use super::team::add_to;
 use super::{IpmSolver, D, D0, D1, Mat, NV};
 use crate::problem::BlockLmi;
 
@@ -90,10 +90,10 @@ impl IpmSolver {
             by_dim!(d, matmul(&blk.t1, &blk.usinv, &mut blk.t2));
             part.s[0] += by_dim!(d, mdot(&blk.t2, &blk.t2));
             // The affine direction's share <R0, W(rz) - Z>, while R0 is at hand.
-            keep_block_value(part, blk, by_dim!(d, mdot_diff(&blk.r0, &blk.wrz, &blk.z)));
+            blk.kept = by_dim!(d, mdot_diff(&blk.r0, &blk.wrz, &blk.z));
         });
         let mut q0 = 0.0;
-        for part in in_order(&self.parts) {
+        for part in self.team.sums(&self.parts) {
             q0 += part.s[0];
         }
         let den = dotv(&self.c, &w1) + q0.max(0.0) + self.kappa / self.tau;
@@ -112,7 +112,7 @@ impl IpmSolver {
         }
         let mut extra = r.rtau - kappa - dotv(&t.w2, &r.rx);
         // <R0, W(rz) - Z> of each block, from `eliminate_tau_row`.
-        for v in each_block_value(&self.parts) {
+        for v in self.blocks.iter().map(|b| b.kept) {
             extra += v;
         }
         let mut dxa = [0.0; NV];
@@ -132,10 +132,10 @@ impl IpmSolver {
     #[inline(always)]
     pub(super) fn centring(&mut self, r: &Residuals, a: &Affine, alpha: f64, degree: f64) -> Centring {
         let mut mua = (self.tau + alpha * a.dtau) * (self.kappa + alpha * a.dkappa);
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
-            keep_block_value(part, blk, by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha)));
+        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
+            blk.kept = by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha));
         });
-        for v in each_block_value(&self.parts) {
+        for v in self.blocks.iter().map(|b| b.kept) {
             mua += v;
         }
         mua /= degree;
@@ -162,7 +162,7 @@ impl IpmSolver {
         });
         let mut frz = [0.0; NV];
         let mut extra_r0 = 0.0;
-        for part in in_order(&self.parts) {
+        for part in self.team.sums(&self.parts) {
             add_to(&mut frz, &part.v);
             extra_r0 += part.s[0];
         }
@@ -223,7 +223,7 @@ impl IpmSolver {
         let mut rho1 = [0.0; NV];
         let mut f0dz = 0.0;
         if with_residual {
-            for part in in_order(&self.parts) {
+            for part in self.team.sums(&self.parts) {
                 add_to(&mut rho1, &part.v);
                 f0dz += part.s[0];
             }

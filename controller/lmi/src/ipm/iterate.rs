@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use super::info::Phase;
 use super::kernels::*;
 use super::step::Step;
-use super::team::{add_to, in_order};
+use super::team::add_to;
 use super::termination::{Exit, Residuals, Tolerances};
 use super::{IpmInfo, IpmSolver, D, D0, D1, DD, NV};
 use crate::solver::{RawSolve, RawStatus};
@@ -154,7 +154,7 @@ impl IpmSolver {
         });
         let mut fz = [0.0; NV];
         let (mut f0z, mut sz, mut ns, mut nzz) = (0.0, 0.0, 0.0, 0.0);
-        for part in in_order(&self.parts) {
+        for part in self.team.sums(&self.parts) {
             add_to(&mut fz, &part.v);
             f0z += part.s[0];
             sz += part.s[1];

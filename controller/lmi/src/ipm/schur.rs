@@ -2,7 +2,7 @@
 //! Gram matrices in closed form, its Cholesky factorisation and solves.
 
 use super::blocks::{vix, Block};
-use super::team::{add_to, in_order};
+use super::team::add_to;
 use super::termination::Exit;
 use super::kernels::{hkm_w, matmul, scale, sym_scaled};
 use super::{IpmSolver, D, D0, D1, MAXV, NV};
@@ -83,7 +83,7 @@ impl IpmSolver {
         self.h = [0.0; NV * NV];
         let mut g = [0.0; NV];
         let mut a1 = [0.0; NV];
-        for part in in_order(&self.parts) {
+        for part in self.team.sums(&self.parts) {
             add_to(&mut self.h, &part.h);
             add_to(&mut g, &part.v);
             add_to(&mut a1, &part.v2);

@@ -52,9 +52,9 @@ pub struct IpmSettings {
     pub phase_times: bool,
     /// Share each phase's per-block work with a second thread, which spins while a solve
     /// runs and parks between solves (see `team.rs`). The result is the same bits either
-    /// way. It is started at the first solve only if the calling thread may run on two CPUs
-    /// or more, and runs under SCHED_OTHER. Default false: the worker keeps a second core
-    /// busy for the whole solve.
+    /// way. It takes part only in solves called from a thread under a normal (not
+    /// real-time) policy that may run on two CPUs or more. Default false: the worker keeps a
+    /// second core busy for the whole solve.
     pub worker_thread: bool,
 }
 

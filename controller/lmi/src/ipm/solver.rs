@@ -108,10 +108,10 @@ impl IpmSolver {
         self.settings.warm_start = on;
     }
 
-    /// Whether a worker thread shares each phase's per-block work (`worker_thread` was set
-    /// and the solver could start one: see [`IpmSettings::worker_thread`]).
+    /// Whether a worker thread shared the last solve's per-block work (`worker_thread` was
+    /// set, and the calling thread could have one: see [`IpmSettings::worker_thread`]).
     pub fn has_worker(&self) -> bool {
-        self.team.has_worker()
+        self.team.is_active()
     }
 
     /// Diagnostics of the last solve.
@@ -160,10 +160,7 @@ impl LmiSolver for IpmSolver {
             self.setup(data);
         }
         self.clock.lap(Phase::Structure);
-        if self.settings.worker_thread {
-            self.team.enable();
-        }
-        self.team.wake();
+        let _end_of_solve = self.team.begin_solve(self.settings.worker_thread);
         let warm = self.settings.warm_start && self.warm_valid;
         let mut raw = self.run(start, time_limit);
         if warm && !matches!(raw.status, RawStatus::Solved | RawStatus::AlmostSolved | RawStatus::MaxTime) {
@@ -173,7 +170,6 @@ impl LmiSolver for IpmSolver {
             let cold = self.run(start, time_limit);
             raw = RawSolve { iterations: raw.iterations + cold.iterations, ..cold };
         }
-        self.team.rest();
         self.info.phase_times = self.clock.finish(start);
         raw
     }

@@ -13,6 +13,9 @@ impl IpmSolver {
         let lmi = BlockLmi::new(data);
         let nb = lmi.block_dims.len();
         self.blocks = (0..nb).map(|b| Block::new(lmi.block_dims[b], b >= 2)).collect();
+        for (b, blk) in self.blocks.iter_mut().enumerate() {
+            blk.index = b;
+        }
         self.parts = vec![Partial::new(); nb];
         // Entry ranges: `emit` writes the blocks in order.
         for b in 0..nb {
