@@ -252,3 +252,24 @@ fn a_thread_pinned_to_one_cpu_solves_without_a_worker() {
     .join()
     .expect("the pinned thread's checks");
 }
+
+/// A real-time caller solves alone: once the worker claimed a task the caller would wait for
+/// it, and a normal worker can be preempted by any real-time thread. (Needs the right to
+/// take SCHED_FIFO; where it is refused there is nothing to check.)
+#[test]
+fn a_real_time_caller_solves_without_the_worker() {
+    std::thread::spawn(|| {
+        let param = libc::sched_param { sched_priority: 1 };
+        // SAFETY: plain system call on the calling thread with a valid parameter.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+            eprintln!("SCHED_FIFO refused here: the real-time caller cannot be checked on this machine");
+            return;
+        }
+        let mut single = IpmSolver::default();
+        let mut team = IpmSolver::new(IpmSettings { worker_thread: true, ..IpmSettings::default() });
+        assert_same_solves(&mut single, &mut team);
+        assert!(!team.has_worker(), "a SCHED_FIFO caller used the worker");
+    })
+    .join()
+    .expect("the real-time thread's checks");
+}
