@@ -22,7 +22,6 @@ pub fn make_solver(kind: SolverKind) -> Box<dyn LmiSolver> {
         SolverKind::Clarabel => Box::new(lmi::clarabel_solver::ClarabelSolver::new(true)),
         SolverKind::ClarabelRebuild => Box::new(lmi::clarabel_solver::ClarabelSolver::new(false)),
         SolverKind::Ipm => Box::new(lmi::ipm::IpmSolver::new(lmi::ipm::IpmSettings::default())),
-        SolverKind::IpmWorker => Box::new(lmi::ipm::IpmSolver::new(lmi::ipm::IpmSettings { worker_thread: true, ..Default::default() })),
     }
 }
 

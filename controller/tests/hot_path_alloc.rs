@@ -85,22 +85,14 @@ fn hot_path_pieces_allocate_nothing_after_warm_up() {
 }
 
 /// The online law with the structure-exploiting IPM: solve, verification (static-size blocks)
-/// and the output stage allocate nothing per step, on the closed loop of the paper's scenario;
-/// with its worker thread too (its tasks are pointers to the caller's closures; the counter
-/// is per thread, and the worker's own code allocates nothing either).
+/// and the output stage allocate nothing per step, on the closed loop of the paper's scenario.
 #[test]
 fn the_online_ipm_law_allocates_nothing_per_step() {
-    for solver in [SolverKind::Ipm, SolverKind::IpmWorker] {
-        online_law_allocates_nothing_per_step(solver);
-    }
-}
-
-fn online_law_allocates_nothing_per_step(solver: SolverKind) {
     lmi::blas::single_threaded();
     let config = Config::default();
     let gains = config.nominal().gains();
     let spec = model_spec(&config, Formulation::ReferenceFrame, VertexSet::Independent);
-    let mut law = RhcController::new(&config, spec, make_solver(solver), None);
+    let mut law = RhcController::new(&config, spec, make_solver(SolverKind::Ipm), None);
     let mut z = config.simulation.initial_state();
     let mut k = 0usize;
     let mut fresh = 0usize;
@@ -111,7 +103,7 @@ fn online_law_allocates_nothing_per_step(solver: SolverKind) {
         z = integrate_zoh(&gains, &z, &out.u, config.simulation.period_s, config.simulation.rk4_substeps);
         k += 1;
     };
-    assert_eq!(allocations(5, 60, &mut step), 0, "online law, {solver}");
+    assert_eq!(allocations(5, 60, &mut step), 0, "online law, ipm");
     // the steps counted were real solves, not fallbacks
     assert_eq!(fresh, 65);
 }

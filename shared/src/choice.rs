@@ -82,9 +82,6 @@ named_choice! {
         ClarabelRebuild = "clarabel-rebuild",
         /// The structure-exploiting interior-point method of `lmi::ipm` (26 x 26 Schur complement).
         Ipm = "ipm",
-        /// `ipm` with a second thread sharing each phase's per-block work: the same gains bit
-        /// for bit, sooner, and a second core kept busy while it solves.
-        IpmWorker = "ipm-worker",
     }
 }
 
@@ -178,6 +175,6 @@ mod tests {
 
     #[test]
     fn an_unknown_name_is_refused_with_the_list() {
-        assert_eq!(SolverKind::parse("IPM").unwrap_err().to_string(), "'IPM' is not one of clarabel, clarabel-rebuild, ipm, ipm-worker");
+        assert_eq!(SolverKind::parse("IPM").unwrap_err().to_string(), "'IPM' is not one of clarabel, clarabel-rebuild, ipm");
     }
 }

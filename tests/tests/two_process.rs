@@ -249,24 +249,6 @@ fn parallel_runs_with_different_prefixes_do_not_interfere() {
     }
 }
 
-/// The IPM's worker thread changes when a gain is ready, never which gain: a lockstep
-/// rehearsal with `--solver ipm-worker` is the offline run with `ipm`, to the last digit of
-/// every column but the timings.
-#[test]
-fn the_ipm_worker_thread_tracks_exactly_like_the_offline_ipm() {
-    let reference = offline_ipm();
-    let steps = 30;
-    let dir = TempDir::new("ipm-worker");
-    let (mut c, prefix) = rehearse(&dir, &["--solver", "ipm-worker", "--duration", "3", "--no-plots"]);
-    c.args(CASE);
-    expect_success("rehearse --solver ipm-worker", &run("rehearse", c));
-    check_lockstep_against(reference, dir.path(), &prefix, steps);
-    let traj = Csv::read(&dir.join("trajectory.csv"));
-    let max = compare_trajectories(&traj, &reference.trajectory, steps, 0.0).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
-    assert_eq!(max, 0.0);
-    assert_eq!(read_json(&dir.join("summary.json"))["solver"], "ipm-worker");
-}
-
 #[test]
 fn realtime_at_time_scale_10_converges_and_reports_timing() {
     let dir = TempDir::new("realtime");

@@ -12,10 +12,8 @@
 //!   the same run over a Unix-domain socket of the same payload sizes (spin and blocking, and
 //!   blocking paced at 1 kHz like the paced iceoryx2 rows) as the baseline;
 //! - with the IPM among the solvers: `ipm_warm_cold` (the raw solve, cold against warm
-//!   starts, on the same states; on the default problem also warm without refinement and
-//!   warm with the worker thread), `ipm_phases_us` (where a solve's time goes, phase by
-//!   phase, and the caller's verification; on the default problem with and without the
-//!   worker thread) and `ipm_kernels_ns` (its dense kernels one by one).
+//!   starts, on the same states), `ipm_phases_us` (where a solve's time goes, phase by phase,
+//!   and the caller's verification) and `ipm_kernels_ns` (its dense kernels one by one).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -159,8 +157,7 @@ pub struct RoundTrip {
 pub struct IpmStartFigures {
     pub formulation: &'static str,
     pub vertices: &'static str,
-    /// "cold", "warm", "warm-no-refine" or "warm-worker" (warm, with the IPM's worker
-    /// thread: `IpmSettings::worker_thread`).
+    /// "cold", "warm" or "warm-no-refine".
     pub start: &'static str,
     pub n: usize,
     /// Wall time of the solve call (us).
@@ -183,8 +180,6 @@ pub struct IpmStartFigures {
 pub struct IpmPhaseFigures {
     pub formulation: &'static str,
     pub vertices: &'static str,
-    /// With the IPM's worker thread (`IpmSettings::worker_thread`).
-    pub worker_thread: bool,
     pub n: usize,
     pub iterations_mean: f64,
     /// The median over the states of each phase's time (us): robust to the preemptions of a
@@ -379,12 +374,7 @@ fn thread_cpu_us() -> f64 {
 
 /// The IPM's raw solve along the run from one kind of start (see `IpmStartFigures`).
 fn ipm_start_figures(config: &Config, problems: &[ProblemData], f: Formulation, v: VertexSet, start: &'static str) -> IpmStartFigures {
-    let settings = IpmSettings {
-        warm_start: start != "cold",
-        refine: start != "warm-no-refine",
-        worker_thread: start == "warm-worker",
-        ..IpmSettings::default()
-    };
+    let settings = IpmSettings { warm_start: start != "cold", refine: start != "warm-no-refine", ..IpmSettings::default() };
     let mut ipm = IpmSolver::new(settings);
     let (mut us, mut cpu, mut its) = (Vec::new(), Vec::new(), Vec::new());
     let (mut solved, mut infeasible, mut failed, mut unverified) = (0, 0, 0, 0);
@@ -422,8 +412,8 @@ fn ipm_start_figures(config: &Config, problems: &[ProblemData], f: Formulation, 
 }
 
 /// The IPM's time per phase along the run (see `IpmPhaseFigures`).
-fn ipm_phase_figures(config: &Config, problems: &[ProblemData], f: Formulation, v: VertexSet, worker_thread: bool) -> IpmPhaseFigures {
-    let mut ipm = IpmSolver::new(IpmSettings { phase_times: true, worker_thread, ..IpmSettings::default() });
+fn ipm_phase_figures(config: &Config, problems: &[ProblemData], f: Formulation, v: VertexSet) -> IpmPhaseFigures {
+    let mut ipm = IpmSolver::new(IpmSettings { phase_times: true, ..IpmSettings::default() });
     let mut rows = Vec::with_capacity(problems.len());
     let mut iterations = 0u64;
     for d in problems {
@@ -453,7 +443,6 @@ fn ipm_phase_figures(config: &Config, problems: &[ProblemData], f: Formulation, 
     IpmPhaseFigures {
         formulation: f.name(),
         vertices: vertices_name(f, v),
-        worker_thread,
         n: problems.len(),
         iterations_mean: iterations as f64 / n,
         p50: PhaseUs::of(&rows, |c| Percentiles::of(c).p50),
@@ -475,12 +464,8 @@ fn ipm_figures(
     warm_cold.push(ipm_start_figures(config, problems, f, v, "warm"));
     if (f, v) == PAPER_PROBLEM {
         warm_cold.push(ipm_start_figures(config, problems, f, v, "warm-no-refine"));
-        warm_cold.push(ipm_start_figures(config, problems, f, v, "warm-worker"));
     }
-    phases.push(ipm_phase_figures(config, problems, f, v, false));
-    if (f, v) == PAPER_PROBLEM {
-        phases.push(ipm_phase_figures(config, problems, f, v, true));
-    }
+    phases.push(ipm_phase_figures(config, problems, f, v));
 }
 
 /// The IPM's dense kernels one by one.
@@ -867,16 +852,15 @@ fn ipm_tables(s: &mut String, r: &BenchReport) {
     }
     if !r.ipm_phases_us.is_empty() {
         let _ = writeln!(s, "\nipm phases (us per solve, warm; p50 over states, mean in brackets)");
-        let _ = writeln!(s, "                   (w: worker)   iters  structure     start  residuals     schur    factor  directions      step    update |     solve  verification");
+        let _ = writeln!(s, "                              iters  structure     start  residuals     schur    factor  directions      step    update |     solve  verification");
         for p in &r.ipm_phases_us {
             let (a, m) = (&p.p50, &p.mean);
             let cell = |x: f64, y: f64| format!("{x:.0} ({y:.0})");
             let _ = writeln!(
                 s,
-                "{:<16} {:<11} {:1} {:>4.1} {:>10} {:>9} {:>10} {:>9} {:>9} {:>11} {:>9} {:>9} | {:>9} {:>13}",
+                "{:<16} {:<11} {:>6.1} {:>10} {:>9} {:>10} {:>9} {:>9} {:>11} {:>9} {:>9} | {:>9} {:>13}",
                 p.formulation,
                 p.vertices,
-                if p.worker_thread { "w" } else { "" },
                 p.iterations_mean,
                 cell(a.structure, m.structure),
                 cell(a.start, m.start),

@@ -55,13 +55,6 @@ pub(super) struct Block {
     /// Factors of the trial point of the step (become us, uz when it is accepted).
     pub(super) us_t: Mat,
     pub(super) uz_t: Mat,
-    /// Whether the trial S and Z factored.
-    pub(super) trial_factored: (bool, bool),
-    /// The block's place in the list.
-    pub(super) index: usize,
-    /// The block's own term of a sum that does not start from zero, which the blocks add one
-    /// by one in order (the caller adds `kept` over the blocks after the phase).
-    pub(super) kept: f64,
     /// U_Z^-1 and its transpose, valid for this iteration when zinv_valid.
     pub(super) uzinv: Mat,
     pub(super) lzinv: Mat,
@@ -137,9 +130,6 @@ impl Block {
             uz: [0.0; DD],
             us_t: [0.0; DD],
             uz_t: [0.0; DD],
-            trial_factored: (true, true),
-            index: 0,
-            kept: 0.0,
             uzinv: [0.0; DD],
             lzinv: [0.0; DD],
             zinv_valid: false,

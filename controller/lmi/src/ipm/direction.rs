@@ -6,7 +6,6 @@ use super::blocks::Block;
 use super::termination::Residuals;
 use super::kernels::*;
 use super::schur::SchurRhs;
-use super::team::add_to;
 use super::{IpmSolver, D, D0, D1, Mat, NV};
 use crate::problem::BlockLmi;
 
@@ -83,18 +82,13 @@ impl IpmSolver {
             mw2[i] = -w2[i];
         }
         let lmi = self.lmi.as_ref().expect("set up");
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
+        let mut q0 = 0.0;
+        for blk in self.blocks.iter_mut() {
             let d = blk.dim;
             Self::forward(lmi, blk.geo(), &blk.f0, &blk.kj, &mw2, 1.0, &mut blk.r0);
             by_dim!(d, mul_upper_full(&blk.uz, &blk.r0, &mut blk.t1));
             by_dim!(d, matmul(&blk.t1, &blk.usinv, &mut blk.t2));
-            part.s[0] += by_dim!(d, mdot(&blk.t2, &blk.t2));
-            // The affine direction's share <R0, W(rz) - Z>, while R0 is at hand.
-            blk.kept = by_dim!(d, mdot_diff(&blk.r0, &blk.wrz, &blk.z));
-        });
-        let mut q0 = 0.0;
-        for part in self.team.sums(&self.parts) {
-            q0 += part.s[0];
+            q0 += by_dim!(d, mdot(&blk.t2, &blk.t2));
         }
         let den = dotv(&self.c, &w1) + q0.max(0.0) + self.kappa / self.tau;
         TauRow { w1, w2, u, den }
@@ -111,32 +105,28 @@ impl IpmSolver {
             b1[i] = -r.fz[i] + rhs.a1[i] + r.rx[i];
         }
         let mut extra = r.rtau - kappa - dotv(&t.w2, &r.rx);
-        // <R0, W(rz) - Z> of each block, from `eliminate_tau_row`.
-        for v in self.blocks.iter().map(|b| b.kept) {
-            extra += v;
+        for blk in self.blocks.iter() {
+            extra += by_dim!(blk.dim, mdot_diff(&blk.r0, &blk.wrz, &blk.z));
         }
         let mut dxa = [0.0; NV];
         let dtau_a = self.direction2(&b1, extra, t, &mut dxa);
         let dkappa_a = (-tau * kappa - kappa * dtau_a) / tau;
         let lmi = self.lmi.as_ref().expect("set up");
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
+        for blk in self.blocks.iter_mut() {
             let d = blk.dim;
             blk.primal_direction(lmi, &dxa, dtau_a, theta, true);
             by_dim!(d, matmul(&blk.z, &blk.ta, &mut blk.t1));
             by_dim!(d, neg_sub_sym(&blk.z, &blk.t1, &mut blk.dza));
-        });
+        }
         Affine { dtau: dtau_a, dkappa: dkappa_a }
     }
 
     /// sigma from mu after the affine step of length `alpha`.
     #[inline(always)]
-    pub(super) fn centring(&mut self, r: &Residuals, a: &Affine, alpha: f64, degree: f64) -> Centring {
+    pub(super) fn centring(&self, r: &Residuals, a: &Affine, alpha: f64, degree: f64) -> Centring {
         let mut mua = (self.tau + alpha * a.dtau) * (self.kappa + alpha * a.dkappa);
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
-            blk.kept = by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha));
-        });
-        for v in self.blocks.iter().map(|b| b.kept) {
-            mua += v;
+        for blk in self.blocks.iter() {
+            mua += by_dim!(blk.dim, mdot_step(&blk.s, &blk.dsa, &blk.z, &blk.dza, alpha));
         }
         mua /= degree;
         let sigma = (mua / r.mu).clamp(0.0, 1.0).powi(3);
@@ -152,19 +142,14 @@ impl IpmSolver {
         let (tau, kappa, theta) = (self.tau, self.kappa, self.theta);
         let (sigma, eta) = (c.sigma, c.eta);
         let lmi = self.lmi.as_ref().expect("set up");
-        let smu = sigma * r.mu;
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
-            let d = blk.dim;
-            by_dim!(d, matmul(&blk.dza, &blk.ta, &mut blk.t1));
-            by_dim!(d, combined_rhs(&blk.sinv, smu, &blk.z, &blk.t1, &mut blk.rzc));
-            Self::adjoint_add(lmi, blk, &blk.rzc, &mut part.v);
-            part.s[0] += by_dim!(d, mdot_comb(&blk.r0, &blk.rzc, eta, &blk.wrz));
-        });
         let mut frz = [0.0; NV];
         let mut extra_r0 = 0.0;
-        for part in self.team.sums(&self.parts) {
-            add_to(&mut frz, &part.v);
-            extra_r0 += part.s[0];
+        for blk in self.blocks.iter_mut() {
+            let d = blk.dim;
+            by_dim!(d, matmul(&blk.dza, &blk.ta, &mut blk.t1));
+            by_dim!(d, combined_rhs(&blk.sinv, sigma * r.mu, &blk.z, &blk.t1, &mut blk.rzc));
+            Self::adjoint_add(lmi, blk, &blk.rzc, &mut frz);
+            extra_r0 += by_dim!(d, mdot_comb(&blk.r0, &blk.rzc, eta, &blk.wrz));
         }
         let rtau_c = sigma * r.mu - tau * kappa - a.dtau * a.dkappa;
         let mut b1 = [0.0; NV];
@@ -210,22 +195,16 @@ impl IpmSolver {
     #[inline(always)]
     fn dual_direction(&mut self, dx: &[f64; NV], dtau: f64, rz_scale: f64, with_residual: bool) -> ([f64; NV], f64) {
         let lmi = self.lmi.as_ref().expect("set up");
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
+        let mut rho1 = [0.0; NV];
+        let mut f0dz = 0.0;
+        for blk in self.blocks.iter_mut() {
             let d = blk.dim;
             blk.primal_direction(lmi, dx, dtau, rz_scale, false);
             by_dim!(d, matmul(&blk.z, &blk.t1, &mut blk.t2));
             by_dim!(d, sub_sym(&blk.rzc, &blk.t2, &mut blk.dz));
             if with_residual {
-                Self::adjoint_add(lmi, blk, &blk.dz, &mut part.v);
-                part.s[0] += Self::f0_dot(blk, &blk.dz);
-            }
-        });
-        let mut rho1 = [0.0; NV];
-        let mut f0dz = 0.0;
-        if with_residual {
-            for part in self.team.sums(&self.parts) {
-                add_to(&mut rho1, &part.v);
-                f0dz += part.s[0];
+                Self::adjoint_add(lmi, blk, &blk.dz, &mut rho1);
+                f0dz += Self::f0_dot(blk, &blk.dz);
             }
         }
         (rho1, f0dz)

@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use super::info::Phase;
 use super::kernels::*;
 use super::step::Step;
-use super::team::add_to;
 use super::termination::{Exit, Residuals, Tolerances};
 use super::{IpmInfo, IpmSolver, D, D0, D1, DD, NV};
 use crate::solver::{RawSolve, RawStatus};
@@ -100,6 +99,7 @@ impl IpmSolver {
     /// One iteration, phase by phase; `Err` ends the run.
     #[inline(always)]
     fn iteration(&mut self, p: &mut Progress, start: Instant, time_limit: Option<Duration>) -> Result<(), Exit> {
+        self.invert_s();
         let r = self.residuals(p);
         let go_on = self.check_termination(&r, p, start, time_limit);
         self.clock.lap(Phase::Residuals);
@@ -134,35 +134,35 @@ impl IpmSolver {
         Ok(())
     }
 
-    /// The residuals, objectives and certificate measures of the current iterate (also
-    /// recorded in `self.info`); and S^-1 from the factor of S (computed by the last step's
-    /// backtracking), in the same pass over the blocks.
+    /// S^-1 from the factor of S (computed by the last step's backtracking).
     #[inline(always)]
-    fn residuals(&mut self, p: &Progress) -> Residuals {
-        let lmi = self.lmi.as_ref().expect("set up");
-        let (tau, kappa, theta) = (self.tau, self.kappa, self.theta);
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, part| {
+    fn invert_s(&mut self) {
+        for blk in self.blocks.iter_mut() {
             blk.zinv_valid = false;
             by_dim!(blk.dim, upper_inverse(&blk.us, &mut blk.usinv));
             by_dim!(blk.dim, transpose(&blk.usinv, &mut blk.lsinv));
             by_dim!(blk.dim, mul_upper_full(&blk.usinv, &blk.lsinv, &mut blk.sinv));
-            Self::adjoint_add(lmi, blk, &blk.z, &mut part.v);
-            part.s[0] += Self::f0_dot(blk, &blk.z);
-            part.s[1] += by_dim!(blk.dim, mdot(&blk.s, &blk.z));
-            part.s[2] += by_dim!(blk.dim, mdot(&blk.s, &blk.s));
-            part.s[3] += by_dim!(blk.dim, mdot(&blk.z, &blk.z));
-        });
-        let mut fz = [0.0; NV];
-        let (mut f0z, mut sz, mut ns, mut nzz) = (0.0, 0.0, 0.0, 0.0);
-        for part in self.team.sums(&self.parts) {
-            add_to(&mut fz, &part.v);
-            f0z += part.s[0];
-            sz += part.s[1];
-            ns += part.s[2];
-            nzz += part.s[3];
         }
+    }
+
+    /// The residuals, objectives and certificate measures of the current iterate (also
+    /// recorded in `self.info`).
+    #[inline(always)]
+    fn residuals(&mut self, p: &Progress) -> Residuals {
+        let lmi = self.lmi.as_ref().expect("set up");
+        let (tau, kappa, theta) = (self.tau, self.kappa, self.theta);
+        let mut fz = [0.0; NV];
+        let mut f0z = 0.0;
+        let mut sz = 0.0;
         let mut nrz = 0.0;
+        let mut ns = 0.0;
+        let mut nzz = 0.0;
         for blk in self.blocks.iter() {
+            Self::adjoint_add(lmi, blk, &blk.z, &mut fz);
+            f0z += Self::f0_dot(blk, &blk.z);
+            sz += by_dim!(blk.dim, mdot(&blk.s, &blk.z));
+            ns += by_dim!(blk.dim, mdot(&blk.s, &blk.s));
+            nzz += by_dim!(blk.dim, mdot(&blk.z, &blk.z));
             nrz += blk.rz0_n2;
         }
         nrz *= theta * theta;
@@ -316,12 +316,12 @@ impl IpmSolver {
         self.tau += alpha * dir.dtau;
         self.kappa += alpha * dir.dkappa;
         self.theta *= 1.0 - alpha * dir.eta;
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
+        for blk in self.blocks.iter_mut() {
             blk.s = blk.t1;
             blk.us = blk.us_t;
             blk.uz = blk.uz_t;
             by_dim!(blk.dim, axpy(alpha, &blk.dz, &mut blk.z));
-        });
+        }
         p.iter += 1;
     }
 

@@ -105,12 +105,6 @@
 //! iteration is compiled a second time with AVX2 enabled and chosen at run time (AVX-512 was
 //! slower on the Zen 4 test machine).
 //!
-//! # A second thread (`IpmSettings::worker_thread`, off by default)
-//! Every per-block loop of an iteration runs as tasks (one per vertex block, one for the two
-//! small blocks) shared by the caller and one spinning worker thread (`team.rs`); the sums
-//! over the blocks are formed in block order, so the result is the same bits with or
-//! without it.
-//!
 //! # Reading order
 //! - `solver.rs`: [`IpmSolver`], its state and `solve` (set-up, run, the cold repeat);
 //!   `settings.rs`, `info.rs`: [`IpmSettings`], [`IpmInfo`] with [`IpmPhaseTimes`].
@@ -121,8 +115,7 @@
 //!   combined directions, centring), `step.rs` (step lengths and the exact bound).
 //! - What they stand on: `structure.rs` (the problem's structure vectors and rank-2 terms),
 //!   `blocks.rs` (the per-block workspace), `maps.rs` (F, F* and F0 per block),
-//!   `kernels.rs` (the dense kernels); `team.rs` (who runs the per-block tasks, and their
-//!   partial sums); `bench.rs` times the kernels for `controller bench`.
+//!   `kernels.rs` (the dense kernels); `bench.rs` times the kernels for `controller bench`.
 
 use crate::problem::{M, N, N_VARS, VERTEX_BLOCK_DIM};
 
@@ -164,7 +157,6 @@ mod solver;
 mod start;
 mod step;
 mod structure;
-mod team;
 mod termination;
 #[cfg(test)]
 mod tests;

@@ -2,7 +2,6 @@
 //! Gram matrices in closed form, its Cholesky factorisation and solves.
 
 use super::blocks::{vix, Block};
-use super::team::add_to;
 use super::termination::Exit;
 use super::kernels::{hkm_w, matmul, scale, sym_scaled};
 use super::{IpmSolver, D, D0, D1, MAXV, NV};
@@ -59,16 +58,19 @@ impl IpmSolver {
     pub(super) fn assemble_schur(&mut self) -> SchurRhs {
         let lmi = self.lmi.as_ref().expect("set up");
         let theta = self.theta;
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, true, #[inline(always)] |blk, part| {
+        self.h = [0.0; NV * NV];
+        let mut g = [0.0; NV];
+        let mut a1 = [0.0; NV];
+        for blk in self.blocks.iter_mut() {
             let d = blk.dim;
             if blk.vertex {
                 Self::gram_vertex(blk);
-                Self::schur_vertex(blk, &mut part.h);
+                Self::schur_vertex(blk, &mut self.h);
             } else {
-                Self::schur_small(blk, &mut part.h);
+                Self::schur_small(blk, &mut self.h);
                 if blk.has_f0 {
                     by_dim!(d, hkm_w(&blk.z, &blk.f0, &blk.sinv, &mut blk.t1, &mut blk.t2, &mut blk.wf0));
-                    Self::adjoint_add(lmi, blk, &blk.wf0, &mut part.v);
+                    Self::adjoint_add(lmi, blk, &blk.wf0, &mut g);
                 }
             }
             if blk.rz0_iso.is_finite() {
@@ -78,15 +80,7 @@ impl IpmSolver {
                 by_dim!(d, hkm_w(&blk.z, &blk.rz0, &blk.sinv, &mut blk.t1, &mut blk.t2, &mut blk.wrz));
                 by_dim!(d, scale(&mut blk.wrz, theta));
             }
-            Self::adjoint_add(lmi, blk, &blk.wrz, &mut part.v2);
-        });
-        self.h = [0.0; NV * NV];
-        let mut g = [0.0; NV];
-        let mut a1 = [0.0; NV];
-        for part in self.team.sums(&self.parts) {
-            add_to(&mut self.h, &part.h);
-            add_to(&mut g, &part.v);
-            add_to(&mut a1, &part.v2);
+            Self::adjoint_add(lmi, blk, &blk.wrz, &mut a1);
         }
         SchurRhs { g, a1 }
     }

@@ -50,12 +50,6 @@ pub struct IpmSettings {
     /// (for benchmarks: about ten clock reads per iteration, well under 1% of a solve;
     /// allocation-free; the results are the same). Default false.
     pub phase_times: bool,
-    /// Share each phase's per-block work with a second thread, which spins while a solve
-    /// runs and parks between solves (see `team.rs`). The result is the same bits either
-    /// way. It takes part only in solves called from a thread under a normal (not
-    /// real-time) policy that may run on two CPUs or more. Default false: the worker keeps a
-    /// second core busy for the whole solve.
-    pub worker_thread: bool,
 }
 
 impl Default for IpmSettings {
@@ -75,7 +69,6 @@ impl Default for IpmSettings {
             refine: true,
             trace: false,
             phase_times: false,
-            worker_thread: false,
         }
     }
 }

@@ -4,7 +4,6 @@ use std::time::{Duration, Instant};
 
 use super::blocks::Block;
 use super::info::{Phase, PhaseClock};
-use super::team::{Partial, Team};
 use super::{IpmInfo, IpmSettings, Mat, D, NV};
 use crate::problem::{BlockLmi, ProblemData};
 use crate::solver::{LmiSolver, RawSolve, RawStatus};
@@ -14,9 +13,6 @@ pub struct IpmSolver {
     pub(super) settings: IpmSettings,
     pub(super) lmi: Option<BlockLmi>,
     pub(super) blocks: Vec<Box<Block>>,
-    /// Each task's share of the sums over the blocks, and who runs the tasks.
-    pub(super) parts: Vec<Partial>,
-    pub(super) team: Team,
     /// Total dimension sum_b dim_b (the barrier parameter's degree, plus 1 for tau).
     pub(super) degree: usize,
     pub(super) c: [f64; NV],
@@ -66,8 +62,6 @@ impl IpmSolver {
             settings,
             lmi: None,
             blocks: Vec::new(),
-            parts: Vec::new(),
-            team: Team::default(),
             degree: 0,
             c: [0.0; NV],
             norm_f0: 0.0,
@@ -108,12 +102,6 @@ impl IpmSolver {
         self.settings.warm_start = on;
     }
 
-    /// Whether a worker thread shared the last solve's per-block work (`worker_thread` was
-    /// set, and the calling thread could have one: see [`IpmSettings::worker_thread`]).
-    pub fn has_worker(&self) -> bool {
-        self.team.is_active()
-    }
-
     /// Diagnostics of the last solve.
     pub fn info(&self) -> &IpmInfo {
         &self.info
@@ -130,11 +118,7 @@ impl IpmSolver {
 
 impl LmiSolver for IpmSolver {
     fn name(&self) -> &'static str {
-        if self.settings.worker_thread {
-            "ipm-worker"
-        } else {
-            "ipm"
-        }
+        "ipm"
     }
 
     fn solve(&mut self, data: &ProblemData, time_limit: Option<Duration>) -> RawSolve {
@@ -160,7 +144,6 @@ impl LmiSolver for IpmSolver {
             self.setup(data);
         }
         self.clock.lap(Phase::Structure);
-        let _end_of_solve = self.team.begin_solve(self.settings.worker_thread);
         let warm = self.settings.warm_start && self.warm_valid;
         let mut raw = self.run(start, time_limit);
         if warm && !matches!(raw.status, RawStatus::Solved | RawStatus::AlmostSolved | RawStatus::MaxTime) {

@@ -2,8 +2,6 @@
 //! screening factorisations; a matrix's exact bound from the smallest eigenvalue of
 //! L^-1 dM L^-T (Householder tridiagonalisation and Sturm multisection).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use super::blocks::Block;
 use super::direction::{Affine, Direction};
 use super::termination::Exit;
@@ -96,8 +94,7 @@ impl IpmSolver {
     }
 
     /// Forms the trial point of step alpha (x into `xt`, S into each block's `t1`) and factors
-    /// S and Z of the blocks up to the first failure; the first matrix that is not positive
-    /// definite, as
+    /// S and Z block by block; the first matrix that is not positive definite, as
     /// 2 * block + (0 for S, 1 for Z). The new S is formed as F(x) + F0 tau + theta rz0 from
     /// the new (x, tau, theta), not as S + alpha dS, so that S - F(x) - F0 tau = theta rz0
     /// holds to rounding at the current scale (rounding drift from early, larger iterates
@@ -109,30 +106,19 @@ impl IpmSolver {
             xt[i] = self.x[i] + alpha * dir.dx[i];
         }
         let lmi = self.lmi.as_ref().expect("set up");
-        let xt: &[f64; NV] = xt;
-        // The first block that failed so far: a block after it is skipped (its trial point
-        // is not used), one before it is not, so the first failure in block order is found
-        // whichever thread factors which block, and in order on one thread.
-        let first_failure = AtomicUsize::new(usize::MAX);
-        self.team.for_each_block(&mut self.blocks, &mut self.parts, false, #[inline(always)] |blk, _| {
-            if first_failure.load(Ordering::Relaxed) < blk.index {
-                blk.trial_factored = (true, true);
-                return;
-            }
+        for (b, blk) in self.blocks.iter_mut().enumerate() {
             let d = blk.dim;
             Self::forward(lmi, blk.geo(), &blk.f0, &blk.kj, xt, taut, &mut blk.t1);
             Self::sub_rz0(d, blk.rz0_iso, &blk.rz0, -thetat, &mut blk.t1);
-            blk.trial_factored = by_dim!(d, chol_axpy2(&blk.t1, &blk.ds, 0.0, &mut blk.us_t, &blk.z, &blk.dz, alpha, &mut blk.uz_t));
-            if blk.trial_factored != (true, true) {
-                first_failure.fetch_min(blk.index, Ordering::Relaxed);
+            let (ok_s, ok_z) = by_dim!(d, chol_axpy2(&blk.t1, &blk.ds, 0.0, &mut blk.us_t, &blk.z, &blk.dz, alpha, &mut blk.uz_t));
+            if !ok_s {
+                return Some(2 * b);
             }
-        });
-        let b = first_failure.into_inner();
-        match self.blocks.get(b).map(|blk| blk.trial_factored) {
-            None => None,
-            Some((false, _)) => Some(2 * b),
-            Some(_) => Some(2 * b + 1),
+            if !ok_z {
+                return Some(2 * b + 1);
+            }
         }
+        None
     }
 }
 

@@ -3,7 +3,6 @@
 
 use super::blocks::{vix, Block, Pair};
 use super::kernels::mdot;
-use super::team::Partial;
 use super::{IpmSolver, D, D0, D1, DD, MAXV, NV};
 use crate::problem::{BlockLmi, ConstEntry, ProblemData, Vertex, GAMMA, M, N};
 
@@ -13,10 +12,6 @@ impl IpmSolver {
         let lmi = BlockLmi::new(data);
         let nb = lmi.block_dims.len();
         self.blocks = (0..nb).map(|b| Block::new(lmi.block_dims[b], b >= 2)).collect();
-        for (b, blk) in self.blocks.iter_mut().enumerate() {
-            blk.index = b;
-        }
-        self.parts = vec![Partial::new(); nb];
         // Entry ranges: `emit` writes the blocks in order.
         for b in 0..nb {
             let blk = &mut self.blocks[b];
