@@ -5,7 +5,9 @@ use super::{IpmSolver, D, D0, D1, DD, NV};
 
 impl IpmSolver {
     /// The cold start or, after a solved run with the same vertex count, the warm start;
-    /// factors S and Z. False when a starting matrix is not positive definite.
+    /// factors S and Z. False when a starting matrix is not positive definite. (Inlined, like
+    /// everything the loop calls, so that `run_avx2` compiles it with AVX2.)
+    #[inline(always)]
     pub(super) fn set_start(&mut self) -> bool {
         self.theta = 1.0;
         if self.settings.warm_start && self.warm_valid {
@@ -29,6 +31,7 @@ impl IpmSolver {
     /// x = w x̄, Z = w Z̄ + (1 - w) I; S = F(x) + F0 + shift I for the new data with the
     /// smallest shift >= 1 - w (doubling) that makes it positive definite, so the primal
     /// residual stays a multiple of the identity; tau = 1, kappa = <S, Z> / n.
+    #[inline(always)]
     fn warm_start(&mut self) {
         let lmi = self.lmi.as_ref().expect("set up");
         let w = self.settings.warm_weight;
@@ -72,6 +75,7 @@ impl IpmSolver {
 
     /// Cold start: x = 0, S = I, Z = zeta I (zeta = start_dual_scale), tau = 1,
     /// kappa = sqrt(zeta).
+    #[inline(always)]
     fn cold_start(&mut self) {
         self.x = [0.0; NV];
         let zeta = self.settings.start_dual_scale;
