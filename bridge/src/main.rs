@@ -81,7 +81,16 @@ fn gen_certs(a: GenCertsArgs) -> Exit {
 fn main() {
     let mut cli: Cli = runtime::cli::parse_command_line();
     if let Some(Command::GenCerts(a)) = cli.command.take() {
-        std::process::exit(gen_certs(a).code());
+        let mut code = gen_certs(a).code();
+        // what it printed (the files it wrote) could not be written: an I/O failure, unless
+        // the reader went away (`runtime::println!`)
+        if let Err(e) = runtime::stdout::finish() {
+            eprintln!("bridge gen-certs: writing to standard output: {e}");
+            if code == 0 {
+                code = Exit::Failed.code();
+            }
+        }
+        std::process::exit(code);
     }
     // Zenoh's log output as before, plus the count of refused peers (only Zenoh's log tells)
     bridge::refusals::install("error");

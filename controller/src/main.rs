@@ -615,7 +615,7 @@ fn offline(args: OfflineArgs) -> ExitCode {
 fn main() -> ExitCode {
     lmi::blas::single_threaded();
     let cli: Cli = runtime::cli::parse_command_line();
-    match cli.command {
+    let code = match cli.command {
         Command::Offline(args) => offline(args),
         Command::Run(args) => run_controller(args),
         Command::Table(args) => build_table(args),
@@ -634,5 +634,22 @@ fn main() -> ExitCode {
                 ExitCode::from(2)
             }
         },
+    };
+    with_standard_output_written(code)
+}
+
+/// `code`, or exit 1 (an I/O failure) for a command that otherwise succeeded but could not
+/// write its standard output (a reader that went away is no failure: `runtime::println!`).
+fn with_standard_output_written(code: ExitCode) -> ExitCode {
+    match runtime::stdout::finish() {
+        Ok(()) => code,
+        Err(e) => {
+            eprintln!("controller: writing to standard output: {e}");
+            if code == ExitCode::SUCCESS {
+                ExitCode::from(1)
+            } else {
+                code
+            }
+        }
     }
 }

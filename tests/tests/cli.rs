@@ -229,3 +229,41 @@ fn a_text_option_that_is_not_utf8_is_refused_naming_the_option_in_every_binary()
         assert!(!path.exists(), "{bin} made {}", path.display());
     }
 }
+
+/// Standard output carries data (`print-config`'s TOML, `offline`'s table, `gen-certs`' list).
+/// When it cannot be written because the disk is full, the command fails with exit 1 naming
+/// standard output, after writing every file of its own; when its reader has gone away
+/// (`| head`) nobody is left to read, and the command ends as it would have. Neither panics.
+#[test]
+fn standard_output_on_a_full_disk_fails_with_exit_1_and_a_reader_that_left_is_no_failure() {
+    let dir = TempDir::new("stdout");
+    let full = || std::process::Stdio::from(std::fs::File::create("/dev/full").expect("/dev/full"));
+    let gone = || {
+        let (reader, writer) = std::io::pipe().expect("a pipe");
+        drop(reader);
+        std::process::Stdio::from(writer)
+    };
+    let cases: [(&str, Vec<String>, &str); 3] = [
+        ("controller", vec!["print-config".into()], ""),
+        ("controller", vec!["offline".into(), "--solver".into(), "ipm".into(), "--duration".into(), "1".into(), "--out".into()], "summary.json"),
+        ("bridge", vec!["gen-certs".into(), "--out".into()], "ca.pem"),
+    ];
+    for (bin, args, written) in cases {
+        for (reader, expected) in [("a full disk", 1), ("a reader that went away", 0)] {
+            let out_dir = dir.join(&format!("{bin}-{}-{expected}", args[0]));
+            let mut c = command(bin);
+            c.args(&args);
+            if !written.is_empty() {
+                c.arg(&out_dir);
+            }
+            c.stdout(if expected == 1 { full() } else { gone() }).stderr(std::process::Stdio::piped());
+            let out = c.output().unwrap_or_else(|e| panic!("starting {bin}: {e}"));
+            let name = format!("{bin} {} to {reader}", args.join(" "));
+            let words: &[&str] = if expected == 1 { &["standard output"] } else { &[] };
+            expect_exit(&name, &out, expected, words);
+            if !written.is_empty() {
+                assert!(out_dir.join(written).is_file(), "{name}: {written} not written");
+            }
+        }
+    }
+}

@@ -26,6 +26,29 @@ macro_rules! eprint {
     }};
 }
 
+/// `println!` and `print!` that never panic (std's panic when standard output cannot be
+/// written), for a command's data on standard output: tables, TOML, summaries. A reader that
+/// went away (`| head -3`) is no failure; any other (a full disk under `> file`) is kept for
+/// [`stdout::finish`], which the binary calls last, so that the command exits 1 instead of
+/// reporting success with its output cut. Taken like `eprintln!` above.
+#[macro_export]
+macro_rules! println {
+    () => {
+        $crate::stdout::print(::std::format_args!(""), true)
+    };
+    ($($arg:tt)*) => {
+        $crate::stdout::print(::std::format_args!($($arg)*), true)
+    };
+}
+
+/// See [`println!`].
+#[macro_export]
+macro_rules! print {
+    ($($arg:tt)*) => {
+        $crate::stdout::print(::std::format_args!($($arg)*), false)
+    };
+}
+
 pub mod alloc_count;
 pub mod background;
 pub mod cli;
@@ -39,6 +62,7 @@ pub mod notify;
 pub mod rt;
 pub mod runs;
 pub mod signals;
+pub mod stdout;
 
 // The unit tests count allocations (the endpoint's hot path makes none but iceoryx2's one per
 // publish): this crate's test binary uses the one counting allocator.
