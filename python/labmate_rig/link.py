@@ -323,22 +323,20 @@ class ControllerLink(_Link):
 def remove_leftovers(prefix: str, root: Optional[str] = None) -> bool:
     """Removes what a run's processes leave behind once all of them ended: the resources of
     dead (killed) nodes, and the 16-byte "global management" file iceoryx2 0.10 keeps per
-    prefix in /dev/shm (as the Rust `IpcConfig::remove_leftovers`). Returns False, removing
-    nothing more, while any live node uses the prefix. For launchers and tests with one-off
+    prefix in /dev/shm (as the Rust `IpcConfig::remove_leftovers`). Returns False, keeping that
+    file, while any node of the prefix is left (a live one, or a dead one whose resources could
+    not be removed). For launchers and tests with one-off
     prefixes; not atomic, so not while a process may be starting on the prefix."""
     cfg = iceoryx2_config(prefix, root)
-    others = 0
     for n in iox.Node.list(iox.ServiceType.Ipc, cfg):
         if isinstance(n, iox.NodeState.Dead):
             try:
-                if not n._0.try_remove_stale_resources():
-                    others += 1
-            except Exception as e:  # NodeCleanupFailure
-                if "AlreadyCleanedUp" not in repr(e):
-                    others += 1
-        else:
-            others += 1
-    if others:
+                # (the 0.10 binding returns None, whatever it did: the list below decides)
+                n._0.try_remove_stale_resources()
+            except Exception:  # NodeCleanupFailure, e.g. AlreadyCleanedUp
+                pass
+    # the prefix is free only if no node of it is left, alive or dead
+    if iox.Node.list(iox.ServiceType.Ipc, cfg):
         return False
     tag = c.iceoryx2_prefix(prefix)
     for name in os.listdir("/dev/shm"):

@@ -56,3 +56,22 @@ def test_a_killed_peer_is_reported_gone(binaries, procs, tmp_path):
                 break
         assert kinds[-1] == "peer_gone", kinds
         assert not plant.controller_present()
+
+
+def test_the_leftovers_of_a_killed_process_are_removed(binaries, procs, tmp_path):
+    # kill -9 leaves a dead node; once no node is alive, remove_leftovers clears it and the
+    # prefix's management file, and nothing of the prefix is left in /dev/shm
+    import os
+    from labmate_rig.contract import iceoryx2_prefix
+    from labmate_rig.link import remove_leftovers
+    prefix = unique_prefix("left")
+    ctl = procs("controller", controller_run(binaries, prefix, tmp_path / "ctl"))
+    with lr.PlantLink(prefix) as plant:
+        assert plant.wait_for_controller(10), ctl.describe()
+    ctl.p.send_signal(signal.SIGKILL)
+    ctl.finish(10)
+    tag = iceoryx2_prefix(prefix)
+    assert any(n.startswith(tag) for n in os.listdir("/dev/shm")), "the kill left nothing to remove"
+    assert remove_leftovers(prefix)
+    left = [n for n in os.listdir("/dev/shm") if n.startswith(tag)]
+    assert not left, left
