@@ -652,7 +652,7 @@ fn a_loop_that_fails_mid_run_returns_its_counts_with_the_error() {
         }
     }
     let dom = domain("fails");
-    let (mut ep, _ctl) = start(&dom, |_| Act::Answer);
+    let (mut ep, ctl) = start(&dom, |_| Act::Answer);
     let config = Config::default();
     let mut plant = Plant::new(&config, 1.0, 1.0, new_run_id());
     let Err(failure) = run(&mut ep, &mut plant, &options(Mode::Lockstep, 40), &mut FailsAfter(10), &|| false) else {
@@ -663,4 +663,8 @@ fn a_loop_that_fails_mid_run_returns_its_counts_with_the_error() {
     assert_eq!(failure.outcome.counters.answered, 11, "{:?}", failure.outcome.counters);
     assert_eq!(failure.outcome.counters.periods_integrated, 10, "{:?}", failure.outcome.counters);
     assert_eq!(failure.outcome.round_trip.stats().n, 11);
+    // the controller thread ends when the plant's ports go; its node must be gone before the
+    // domain's leftovers are removed
+    drop(ep);
+    assert_eq!(ctl.join().unwrap().len(), 11);
 }
