@@ -80,7 +80,7 @@ pub(crate) struct Bridge<R: LocalRole> {
     pub(crate) local_present: bool,
     pub(crate) frame_seq: u64,
     pub(crate) expected_in_seq: Option<u64>,
-    pub(crate) last_frame_rx_ns: Option<u64>,
+    pub(crate) loss_clock: summary::LossClock,
     pub(crate) buf: Vec<u8>,
     pub(crate) sent_pairs: Pairing,
     pub(crate) published_pairs: Pairing,
@@ -272,7 +272,7 @@ pub(crate) fn run<R: LocalRole>(s: Settings) -> (Outcome, Option<BridgeSummary>)
         local_present: false,
         frame_seq: 0,
         expected_in_seq: None,
-        last_frame_rx_ns: None,
+        loss_clock: Default::default(),
         buf: Vec::with_capacity(wire::MAX_FRAME_LEN),
         sent_pairs: Pairing::new(),
         published_pairs: Pairing::new(),
@@ -411,7 +411,7 @@ impl<R: LocalRole> Bridge<R> {
             Inbound::LocalPeer { alive } => self.local_peer(alive),
             Inbound::Frame { frame, rx_ns } => {
                 self.frames.received += 1;
-                self.last_frame_rx_ns = Some(rx_ns);
+                self.loss_clock.frame(rx_ns);
                 match self.expected_in_seq {
                     Some(e) if frame.frame_seq > e => self.frames.gaps += frame.frame_seq - e,
                     _ => {}
@@ -487,7 +487,7 @@ impl<R: LocalRole> Bridge<R> {
                 } else if self.remote_bridges.remove(*zid).is_some() {
                     self.counts.remote_bridge_downs += 1;
                     let now = mono_now_ns();
-                    let silent_ms = self.last_frame_rx_ns.map(|t| (now.saturating_sub(t)) as f64 / 1e6);
+                    let silent_ms = self.loss_clock.lost(now);
                     if let Some(ms) = silent_ms {
                         // only meaningful while frames were flowing
                         if ms < 60_000.0 {
@@ -496,7 +496,7 @@ impl<R: LocalRole> Bridge<R> {
                     }
                     match silent_ms {
                         Some(ms) => eprintln!("bridge: {side} bridge {zid} lost (last frame {ms:.0} ms ago)"),
-                        None => eprintln!("bridge: {side} bridge {zid} lost (no frame from it yet)"),
+                        None => eprintln!("bridge: {side} bridge {zid} lost (no frame since it connected)"),
                     }
                     // its process announcements went with it
                     if self.remote_peers.remove(*zid) {

@@ -53,6 +53,28 @@ pub struct LinkCounts {
     pub same_role_conflicts: u64,
 }
 
+/// The silence before a loss of the remote bridge is reported: the time from the last frame
+/// of that connection. A loss with no frame since the previous loss or since start (a
+/// reconnection that was replaced before frames flowed again) measures no detection time: the
+/// silence then includes the earlier outage.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LossClock {
+    last_frame_ns: Option<u64>,
+}
+
+impl LossClock {
+    /// A frame from the remote bridge arrived at `rx_ns`.
+    pub fn frame(&mut self, rx_ns: u64) {
+        self.last_frame_ns = Some(rx_ns);
+    }
+
+    /// The remote bridge was reported lost at `now_ns`: ms since the last frame of this
+    /// connection, if one came. The next loss counts from the next frame.
+    pub fn lost(&mut self, now_ns: u64) -> Option<f64> {
+        self.last_frame_ns.take().map(|t| now_ns.saturating_sub(t) as f64 / 1e6)
+    }
+}
+
 /// The bridge's own latencies, microseconds.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct Latencies {
@@ -149,4 +171,22 @@ pub fn render(s: &BridgeSummary) -> String {
 pub fn write(dir: &Path, s: &BridgeSummary) -> Result<(), runtime::files::ReplaceError> {
     std::fs::create_dir_all(dir).map_err(|source| runtime::files::ReplaceError { path: dir.to_path_buf(), source })?;
     runtime::files::replace_file(&path(dir), &render(s))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LossClock;
+
+    #[test]
+    fn a_loss_measures_the_silence_since_the_last_frame_of_its_own_connection() {
+        let mut c = LossClock::default();
+        assert_eq!(c.lost(5_000_000_000), None, "no frame yet: nothing to measure");
+        c.frame(1_000_000_000);
+        c.frame(2_000_000_000);
+        assert_eq!(c.lost(3_002_000_000), Some(1002.0));
+        // a reconnection replaced before any frame: its loss is not a detection time
+        assert_eq!(c.lost(6_224_000_000), None);
+        c.frame(7_000_000_000);
+        assert_eq!(c.lost(7_040_000_000), Some(40.0));
+    }
 }
