@@ -81,16 +81,10 @@ fn gen_certs(a: GenCertsArgs) -> Exit {
 fn main() {
     let mut cli: Cli = runtime::cli::parse_command_line();
     if let Some(Command::GenCerts(a)) = cli.command.take() {
-        let mut code = gen_certs(a).code();
         // what it printed (the files it wrote) could not be written: an I/O failure, unless
         // the reader went away (`runtime::println!`)
-        if let Err(e) = runtime::stdout::finish() {
-            eprintln!("bridge gen-certs: writing to standard output: {e}");
-            if code == 0 {
-                code = Exit::Failed.code();
-            }
-        }
-        std::process::exit(code);
+        let code = runtime::stdout::exit_code_with_output_written("bridge gen-certs", gen_certs(a).code() as u8);
+        std::process::exit(code.into());
     }
     // Zenoh's log output as before, plus the count of refused peers (only Zenoh's log tells)
     bridge::refusals::install("error");

@@ -638,18 +638,13 @@ fn main() -> ExitCode {
     with_standard_output_written(code)
 }
 
-/// `code`, or exit 1 (an I/O failure) for a command that otherwise succeeded but could not
-/// write its standard output (a reader that went away is no failure: `runtime::println!`).
+/// `code`, or exit 1 for a command that otherwise succeeded but could not write its standard
+/// output (a reader that went away is no failure: `runtime::println!`).
 fn with_standard_output_written(code: ExitCode) -> ExitCode {
-    match runtime::stdout::finish() {
-        Ok(()) => code,
-        Err(e) => {
-            eprintln!("controller: writing to standard output: {e}");
-            if code == ExitCode::SUCCESS {
-                ExitCode::from(1)
-            } else {
-                code
-            }
-        }
+    let succeeded = code == ExitCode::SUCCESS;
+    match runtime::stdout::exit_code_with_output_written("controller", if succeeded { 0 } else { 1 }) {
+        0 => code,
+        _ if succeeded => ExitCode::from(1),
+        _ => code,
     }
 }

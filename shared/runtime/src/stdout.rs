@@ -35,3 +35,20 @@ pub fn finish() -> Result<(), io::Error> {
         None => Ok(()),
     }
 }
+
+/// A command's exit code once its standard output is flushed: `code`, or 1 (an I/O failure)
+/// when the command otherwise succeeded but its output could not be written; the failure is
+/// reported on stderr as `<program>: writing to standard output: ...`.
+pub fn exit_code_with_output_written(program: &str, code: u8) -> u8 {
+    match finish() {
+        Ok(()) => code,
+        Err(e) => {
+            eprintln!("{program}: writing to standard output: {e}");
+            if code == 0 {
+                1
+            } else {
+                code
+            }
+        }
+    }
+}
