@@ -2,7 +2,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use plant::log::{RowSink, StepRow, TorqueStatus};
 use plant::model::Plant;
@@ -73,8 +73,7 @@ fn controller(cfg: IpcConfig, act: fn(u64) -> Act, ready: Arc<AtomicBool>) -> st
                     }
                     ep.publish_torque(&t).unwrap();
                     if s.has(state_flags::FINAL) {
-                        // keep the ports until the plant has read the answer
-                        let _ = ep.wait_state(Duration::from_millis(300));
+                        hold_until_the_plant_is_gone(&mut ep);
                         return seen;
                     }
                 }
@@ -83,6 +82,19 @@ fn controller(cfg: IpcConfig, act: fn(u64) -> Act, ready: Arc<AtomicBool>) -> st
             }
         }
     })
+}
+
+/// Keeps a controller's ports until the plant's endpoint is gone: iceoryx2 discards a sample
+/// its reader has not taken when the publisher goes, so the final answer must outlive the
+/// plant's read of it (the test drops the plant's endpoint once `run` returned).
+fn hold_until_the_plant_is_gone(ep: &mut ControllerEndpoint) {
+    let limit = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < limit {
+        if let WaitResult::PeerGone | WaitResult::Interrupted = ep.wait_state(Duration::from_millis(200)).unwrap() {
+            return;
+        }
+    }
+    panic!("the plant's endpoint was kept after its run (drop it before joining the controller)");
 }
 
 /// Options for `plant` (its true gains set the brake): the default configuration's watchdog
@@ -139,6 +151,7 @@ fn lockstep_integrates_the_answers_and_rejects_bad_ones() {
     let steps = 40;
     let mut rows: Vec<StepRow> = Vec::with_capacity(steps as usize + 1); // no growth in the window
     let o = run(&mut ep, &mut plant, &options(Mode::Lockstep, steps), &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
 
     assert_eq!(o.end, End::Completed);
@@ -212,6 +225,7 @@ fn realtime_holds_when_the_answer_misses_the_deadline() {
     let mut rows: Vec<StepRow> = Vec::new();
     let steps = 60;
     let o = run(&mut ep, &mut plant, &options(Mode::Realtime, steps), &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert_eq!(o.end, End::Completed);
     let c = o.counters;
@@ -326,6 +340,7 @@ fn a_stop_request_ends_the_run_with_a_final_sample() {
         published.get() > 7
     };
     let o = run(&mut ep, &mut plant, &options(Mode::Lockstep, 100), &mut rows, &stop).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert_eq!(o.end, End::Interrupted);
     assert_eq!(o.counters.answered, 7);
@@ -369,6 +384,7 @@ fn realtime_overrun_skips_the_missed_periods_without_bursting() {
     // the default watchdog (W = 3, brake): skipped periods count towards it
     let opts = options_for(Mode::Realtime, steps, &plant);
     let o = run(&mut ep, &mut plant, &opts, &mut sink, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     let c = o.counters;
     assert_eq!(o.end, End::Completed);
@@ -475,6 +491,7 @@ fn realtime_watchdog_enters_the_safe_state_after_w_periods_and_leaves_it_on_fres
     let safe = opts.watchdog.safe;
     let mut rows: Vec<StepRow> = Vec::new();
     let o = run(&mut ep, &mut plant, &opts, &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert_eq!(o.end, End::Completed);
     let f = &o.faults;
@@ -518,6 +535,7 @@ fn lockstep_watchdog_trips_on_a_missing_answer_and_lockstep_resumes() {
     opts.watchdog.lockstep_timeout = Duration::from_millis(80);
     let mut rows: Vec<StepRow> = Vec::new();
     let o = run(&mut ep, &mut plant, &opts, &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert_eq!(o.end, End::Completed);
     let f = &o.faults;
@@ -548,40 +566,57 @@ fn lockstep_watchdog_trips_on_a_missing_answer_and_lockstep_resumes() {
 fn a_restarted_controller_is_a_reconnect_and_the_plant_leaves_the_safe_state() {
     let dom = domain("recon");
     let config = Config::default();
-    // controller #1 answers 0..15 and vanishes; #2 (another run id) appears 100 ms later
-    fn ctl(cfg: IpcConfig, id: u64, until: u64, delay: Duration) -> std::thread::JoinHandle<u64> {
+    // controller #1 answers 0..15 and vanishes; #2 (another run id) appears 100 ms after #1's
+    // endpoint is gone (a channel orders them, whatever the scheduling)
+    fn ctl(
+        cfg: IpcConfig,
+        id: u64,
+        until: u64,
+        after: Option<std::sync::mpsc::Receiver<()>>,
+        gone: Option<std::sync::mpsc::Sender<()>>,
+    ) -> std::thread::JoinHandle<u64> {
         std::thread::spawn(move || {
-            std::thread::sleep(delay);
+            if let Some(first_gone) = after {
+                first_gone.recv().expect("controller #1 ended");
+                std::thread::sleep(Duration::from_millis(100));
+            }
             let mut ep = ControllerEndpoint::new(&cfg).unwrap();
             let mut answered = 0;
             loop {
                 match ep.wait_state(Duration::from_secs(20)).unwrap() {
                     WaitResult::Received(s) => {
                         if s.seq >= until {
-                            return answered;
+                            break;
                         }
                         ep.publish_torque(&TorqueSample::answering(&s, id, script(s.seq), verdict::ON_TIME)).unwrap();
                         answered += 1;
                         if s.has(state_flags::FINAL) {
-                            let _ = ep.wait_state(Duration::from_millis(300));
-                            return answered;
+                            hold_until_the_plant_is_gone(&mut ep);
+                            break;
                         }
                     }
                     WaitResult::Timeout => {}
-                    WaitResult::PeerGone | WaitResult::Interrupted => return answered,
+                    WaitResult::PeerGone | WaitResult::Interrupted => break,
                 }
             }
+            drop(ep);
+            if let Some(tx) = gone {
+                let _ = tx.send(());
+            }
+            answered
         })
     }
-    let first = ctl(dom.0.clone(), 101, 15, Duration::ZERO);
+    let (first_gone, after_first) = std::sync::mpsc::channel();
+    let first = ctl(dom.0.clone(), 101, 15, None, Some(first_gone));
     let mut ep = PlantEndpoint::new(&dom.0).unwrap();
     assert!(ep.wait_for_controller(Duration::from_secs(10)).unwrap());
-    let second = ctl(dom.0.clone(), 202, u64::MAX, Duration::from_millis(150));
+    let second = ctl(dom.0.clone(), 202, u64::MAX, Some(after_first), None);
     let mut plant = Plant::new(&config, 1.0, 1.0, new_run_id());
     let mut opts = options_for(Mode::Realtime, 120, &plant);
     opts.time_scale = 20.0;
     let mut rows: Vec<StepRow> = Vec::new();
     let o = run(&mut ep, &mut plant, &opts, &mut rows, &|| false).unwrap();
+    drop(ep);
     let (a1, a2) = (first.join().unwrap(), second.join().unwrap());
     assert_eq!(o.end, End::Completed);
     let f = &o.faults;
@@ -609,6 +644,7 @@ fn plant_side_faults_corrupt_and_drop_its_state_samples() {
     opts.faults = FaultArgs { fault: Some(FaultKind::Nan), fault_step: 3, fault_every: 5, fault_ms: 0.0 };
     let mut rows: Vec<StepRow> = Vec::new();
     let o = run(&mut ep, &mut plant, &opts, &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert_eq!(o.faults.injected, 4); // 3, 8, 13, 18
     for s in &seen {
@@ -624,6 +660,7 @@ fn plant_side_faults_corrupt_and_drop_its_state_samples() {
     opts.faults = FaultArgs { fault: Some(FaultKind::Drop), fault_step: 6, fault_every: 0, fault_ms: 0.0 };
     let mut rows: Vec<StepRow> = Vec::new();
     let o = run(&mut ep, &mut plant, &opts, &mut rows, &|| false).unwrap();
+    drop(ep);
     let seen = ctl.join().unwrap();
     assert!(!seen.iter().any(|s| s.seq == 6), "a dropped sample was published");
     assert_eq!(o.counters.published, 20); // 19 periods + the final sample
