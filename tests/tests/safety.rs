@@ -384,8 +384,10 @@ fn devices_fifos_and_huge_files_are_refused_promptly_naming_the_option() {
         assert!(t0.elapsed() < PROMPTLY, "{what}: {:?}", t0.elapsed());
     }
     // SIGTERM ends a wait for the peer at once, with the shell's code for it
-    let p = Proc::spawn("plant", plant_cmd(&unique_prefix("hst"), &dir.join("p3"), &["--controller-timeout-s", "600"]));
-    std::thread::sleep(Duration::from_millis(500));
+    let waiting = unique_prefix("hst");
+    let p = Proc::spawn("plant", plant_cmd(&waiting, &dir.join("p3"), &["--controller-timeout-s", "600"]));
+    // its prefix's management segment exists: the plant is set up (handlers first) and waits
+    wait_for_segment(&waiting, |m| m.len() > 0);
     let t0 = Instant::now();
     p.signal(libc::SIGTERM);
     let out = p.finish();
@@ -579,7 +581,7 @@ fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_i
     let dir = TempDir::new("sameid");
     let prefix = unique_prefix("sid");
     let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("c"), &["--state-timeout-s", "30"]));
+    let mut ctl = Proc::spawn_with_stderr_file("controller", controller_cmd(&prefix, &dir.join("c"), &["--state-timeout-s", "30"]), &dir.join("controller.stderr"));
     let run = new_run_id();
     let z = [4.0, 2.0, -1.047, 0.0, 0.0];
     let answer = |ep: &mut PlantEndpoint, seq: u64| wait_answer(ep, run, Some(seq));
@@ -598,14 +600,17 @@ fn a_plant_restarted_with_the_same_run_id_is_answered_and_a_seq_that_goes_back_i
     let mut foreign = StateSample::new(run, 100, 10.0, z, state_flags::LOCKSTEP);
     foreign.contract_version += 1;
     second.publish_state(&foreign).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
+    // answered open loop (a rejected state): taken before the next one replaces it
+    assert!(answer(&mut second, 100), "the sample outside the contract was not answered");
     for k in 0..3 {
         second.publish_state(&StateSample::new(run, k, k as f64 * 0.1, z, state_flags::LOCKSTEP)).unwrap();
         assert!(answer(&mut second, k), "the restarted plant's state {k} (same run id) was not answered");
     }
     // the live plant's seq goes back: not answered, and said
     second.publish_state(&StateSample::new(run, 1, 0.1, z, state_flags::LOCKSTEP)).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    // not answered: the controller says so, and only then comes the final sample (which would
+    // replace it in the newest-wins buffer)
+    ctl.wait_for_stderr("not answering state 1", Duration::from_secs(60));
     second.publish_state(&StateSample::new(run, 3, 0.3, z, state_flags::LOCKSTEP | state_flags::FINAL)).unwrap();
     let out = ctl.finish();
     drop(second);
@@ -724,7 +729,12 @@ fn what_a_kill_during_start_up_leaves_is_cleaned_by_the_next_run() {
     // and one made by hand: a dead node that lost its details (as a kill during the clean-up
     // of a dead node leaves it; iceoryx2 alone would look for it in its default domain)
     let mut p = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--controller-timeout-s", "5"]));
-    std::thread::sleep(Duration::from_millis(500));
+    // its node exists (details and all) before the kill
+    let t0 = Instant::now();
+    while !testkit::files_under(&root.join("nodes")).iter().any(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with(&iox) && n.to_string_lossy().ends_with("node.details"))) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "the plant made no node");
+        std::thread::sleep(Duration::from_millis(10));
+    }
     p.signal(libc::SIGKILL);
     let _ = p.child.take().map(|mut c| c.wait());
     for f in testkit::files_under(&root.join("nodes")) {

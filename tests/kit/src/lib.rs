@@ -128,13 +128,39 @@ pub fn mkfifo(p: &Path) {
 pub struct Proc {
     pub name: String,
     pub child: Option<Child>,
+    /// Where stderr goes when the test must read it while the process runs.
+    stderr_file: Option<PathBuf>,
 }
 
 impl Proc {
     /// Starts `cmd` with stdout and stderr captured.
     pub fn spawn(name: &str, mut cmd: Command) -> Proc {
         let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
-        Proc { name: name.into(), child: Some(child) }
+        Proc { name: name.into(), child: Some(child), stderr_file: None }
+    }
+
+    /// [`Proc::spawn`] with stderr written to `path`, which [`Proc::wait_for_stderr`] reads
+    /// while the process runs ([`Proc::finish`] still returns it).
+    pub fn spawn_with_stderr_file(name: &str, mut cmd: Command, path: &Path) -> Proc {
+        let file = std::fs::File::create(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let child = cmd.stdout(Stdio::piped()).stderr(file).spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Proc { name: name.into(), child: Some(child), stderr_file: Some(path.to_path_buf()) }
+    }
+
+    /// Waits until the stderr file holds `needle` (panics after `limit` or when the process
+    /// ended without it): a point the process has reached, instead of a sleep.
+    pub fn wait_for_stderr(&mut self, needle: &str, limit: Duration) {
+        let path = self.stderr_file.clone().expect("started with spawn_with_stderr_file");
+        let t0 = Instant::now();
+        loop {
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            if text.contains(needle) {
+                return;
+            }
+            let ended = self.child.as_mut().and_then(|c| c.try_wait().ok().flatten());
+            assert!(ended.is_none() && t0.elapsed() < limit, "{}: no {needle:?} after {:?} ({ended:?}); stderr:\n{text}", self.name, t0.elapsed());
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     pub fn pid(&self) -> i32 {
@@ -156,7 +182,12 @@ impl Proc {
         let mut child = self.child.take().expect("not finished yet");
         // Drain the pipes in threads so a chatty child cannot block on a full pipe.
         let mut so = child.stdout.take().expect("piped");
-        let mut se = child.stderr.take().expect("piped");
+        let mut se: Box<dyn std::io::Read + Send> = match (child.stderr.take(), &self.stderr_file) {
+            (Some(pipe), _) => Box::new(pipe),
+            // read after the exit below: the file is complete then
+            (None, Some(_)) => Box::new(std::io::empty()),
+            (None, None) => panic!("stderr neither piped nor in a file"),
+        };
         let t_out = std::thread::spawn(move || {
             let mut v = Vec::new();
             let _ = std::io::Read::read_to_end(&mut so, &mut v);
@@ -179,7 +210,11 @@ impl Proc {
             }
             std::thread::sleep(Duration::from_millis(20));
         };
-        Output { status, stdout: t_out.join().unwrap_or_default(), stderr: t_err.join().unwrap_or_default() }
+        let mut stderr = t_err.join().unwrap_or_default();
+        if let Some(path) = &self.stderr_file {
+            stderr = std::fs::read(path).unwrap_or_default();
+        }
+        Output { status, stdout: t_out.join().unwrap_or_default(), stderr }
     }
 }
 
