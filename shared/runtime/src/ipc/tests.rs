@@ -181,8 +181,7 @@ fn late_controller_gets_the_state_while_the_plant_waits_for_torque() {
         let mut ctl = ControllerEndpoint::new(&cfg2).unwrap();
         let s = expect_received(ctl.wait_state(LONG).unwrap());
         ctl.publish_torque(&torque_for(&s, 1)).unwrap();
-        // stay alive until the plant has read the torque
-        let _ = ctl.wait_state(Duration::from_millis(500));
+        hold_until_the_plant_is_gone(&mut ctl);
         s.seq
     });
     let t = loop {
@@ -193,8 +192,22 @@ fn late_controller_gets_the_state_while_the_plant_waits_for_torque() {
         }
     };
     assert_eq!((t.answers_seq, t.plant_run_id), (0, run));
-    assert_eq!(ctl.join().unwrap(), 0);
     assert!(plant.stats().peer_joins >= 1);
+    drop(plant);
+    assert_eq!(ctl.join().unwrap(), 0);
+}
+
+/// Keeps a controller's ports until the plant's endpoint is gone: iceoryx2 discards a sample
+/// its reader has not taken when the publisher goes, so an answer must outlive its reading
+/// (the test drops the plant once it has it).
+fn hold_until_the_plant_is_gone(ctl: &mut ControllerEndpoint) {
+    let limit = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < limit {
+        if ctl.wait_state(Duration::from_millis(200)).unwrap() == WaitResult::PeerGone {
+            return;
+        }
+    }
+    panic!("the plant's endpoint outlived its test");
 }
 
 #[test]
@@ -290,13 +303,15 @@ fn a_peer_that_leaves_is_reported_promptly() {
         let mut ctl = ControllerEndpoint::new(&cfg2).unwrap();
         ready_tx.send(()).unwrap();
         assert!(ctl.wait_for_plant(LONG).unwrap());
+        ready_tx.send(()).unwrap();
         let t0 = Instant::now();
         let r = ctl.wait_state(Duration::from_secs(10)).unwrap();
         (r, t0.elapsed())
     });
     ready_rx.recv().unwrap();
     let plant = PlantEndpoint::new(&cfg).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
+    // the controller has seen the plant: now it leaves
+    ready_rx.recv().unwrap();
     drop(plant);
     let (r, took) = waiter.join().unwrap();
     assert_eq!(r, WaitResult::PeerGone);
@@ -364,8 +379,7 @@ fn ping_pong_without_allocation(wait: WaitMode) {
             ctl.publish_torque(&t).unwrap();
         }
         let allocs = crate::alloc_count::thread_allocations() - before;
-        // keep the ports alive until the plant has the last answer
-        let _ = ctl.wait_state(Duration::from_millis(200));
+        hold_until_the_plant_is_gone(&mut ctl);
         allocs
     });
     ready_rx.recv().unwrap();
@@ -382,6 +396,7 @@ fn ping_pong_without_allocation(wait: WaitMode) {
         assert_eq!(t.answers_seq, k);
     }
     let plant_allocs = crate::alloc_count::thread_allocations() - before;
+    drop(plant);
     let ctl_allocs = ctl.join().unwrap();
     let rounds = ROUNDS - WARMUP;
     assert_eq!(
