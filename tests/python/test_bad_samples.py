@@ -78,10 +78,16 @@ def test_bad_samples_are_rejected_and_counted_by_cause(binaries, procs, tmp_path
         send(link, good)
         a = answer(link, good)
         assert a is not None and a.verdict == Verdict.ON_TIME
-        # not answered at all: a repeat, a step back, a state of another run from this publisher
-        for s in (state(10), state(3), StateSample.make(lr.new_run_id(), 11, 1.1, Z0, flags)):
+        # not answered at all: a repeat, a step back, a state of another run from this publisher.
+        # Each must be read before the next replaces it (newest wins): the controller names the
+        # last two on stderr; a repeat it passes over in silence, so that one gets 2 s.
+        unanswered = [(state(10), None), (state(3), "not answering state 3"),
+                      (StateSample.make(lr.new_run_id(), 11, 1.1, Z0, flags), "ignoring a state of plant run")]
+        for s, said in unanswered:
             send(link, s)
-            assert answer(link, s, timeout_s=0.5) is None, f"seq {s.seq} was answered"
+            if said is not None:
+                assert ctl.wait_for_output(said, 60, stream="stderr"), ctl.describe()
+            assert answer(link, s, timeout_s=0.5 if said else 2.0) is None, f"seq {s.seq} was answered"
         final = state(11, flags=flags | StateFlags.FINAL)
         send(link, final)
         a = answer(link, final)
