@@ -86,6 +86,11 @@ pub fn claim_new_run(root: &Path, keep: usize, role: Role) -> Result<(OutDir, Ve
     std::fs::create_dir_all(root).map_err(io(root))?;
     let lock_path = root.join(".runs.lock");
     let root_lock = open_lock(&lock_path, true).map_err(io(&lock_path))?;
+    // a FIFO or a device there is somebody else's, not the lock other runs take
+    let kind = root_lock.metadata().map_err(io(&lock_path))?.file_type();
+    if !kind.is_file() {
+        return Err(OutputError::NotRegular { option: "--out-root", path: lock_path, kind: crate::files::file_kind(&kind) });
+    }
     let give_up = Instant::now() + ROOT_LOCK_WAIT;
     while !try_flock(&root_lock, true).map_err(io(&lock_path))? {
         if Instant::now() >= give_up {
@@ -182,6 +187,19 @@ fn prune(root: &Path, keep: usize, role: Role) -> Vec<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_fifo_in_place_of_the_root_lock_is_refused_naming_out_root() {
+        let dir = testkit::TempDir::new("rootfifo");
+        let root = dir.join("runs");
+        std::fs::create_dir_all(&root).unwrap();
+        testkit::mkfifo(&root.join(".runs.lock"));
+        let e = claim_new_run(&root, 3, Role::Plant).map(|_| ()).unwrap_err();
+        assert!(matches!(e, OutputError::NotRegular { option: "--out-root", .. }), "{e}");
+        assert!(e.to_string().contains(".runs.lock") && e.to_string().contains("fifo"), "{e}");
+        // nothing was made beside it
+        assert_eq!(std::fs::read_dir(&root).unwrap().count(), 1);
+    }
 
     #[test]
     fn names_sort_by_start_then_collision_number() {
