@@ -68,6 +68,10 @@ pub(crate) enum CriteriaError {
     BadFigure(String),
     #[error("--criteria: `{0}`: the bound is not a finite number")]
     BadBound(String),
+    #[error("--criteria: `{0}`: the bound is too small to be told from 0 (below 1e-300)")]
+    BoundUnderflows(String),
+    #[error("--criteria: an empty item (no criterion at all, a doubled or trailing comma, or an unset variable): give figure OP bound, e.g. late_torques<=0")]
+    Empty,
 }
 
 /// Parses the comma-separated list (before any process starts).
@@ -75,7 +79,11 @@ pub(crate) fn parse(text: &str) -> Result<Vec<Criterion>, CriteriaError> {
     if text.len() > MAX_TEXT {
         return Err(CriteriaError::TooLong);
     }
-    let items: Vec<&str> = text.split(',').map(str::trim).filter(|s| !s.is_empty()).collect();
+    let items: Vec<&str> = text.split(',').map(str::trim).collect();
+    // an empty list passes everything: a check that was asked for must check something
+    if items.iter().any(|s| s.is_empty()) {
+        return Err(CriteriaError::Empty);
+    }
     if items.len() > MAX_CRITERIA {
         return Err(CriteriaError::TooMany);
     }
@@ -91,7 +99,13 @@ fn parse_one(item: &str) -> Result<Criterion, CriteriaError> {
     if !figure.split('.').all(name_ok) {
         return Err(CriteriaError::BadFigure(item.into()));
     }
+    let text = bound;
     let bound: f64 = bound.parse().ok().filter(|b: &f64| b.is_finite()).ok_or_else(|| CriteriaError::BadBound(item.into()))?;
+    // 1e-400 reads as 0: the criterion would not be the one written
+    let written_zero = text.split(['e', 'E']).next().unwrap_or("").chars().all(|c| !c.is_ascii_digit() || c == '0');
+    if (bound != 0.0 && bound.abs() < 1e-300) || (bound == 0.0 && !written_zero) {
+        return Err(CriteriaError::BoundUnderflows(item.into()));
+    }
     Ok(Criterion { figure: figure.into(), op, bound })
 }
 
@@ -123,7 +137,7 @@ mod tests {
     use serde_json::json;
 
     #[test]
-    fn parses_the_documented_example_and_every_operator() {
+    fn parses_the_documented_example_and_every_operator() -> Result<(), CriteriaError> {
         let c = parse("late_torques<=0, round_trip_us.p99<=500,x>1e-3,y>=-2,z<7,w==1").unwrap();
         assert_eq!(c.len(), 6);
         assert_eq!(c[0], Criterion { figure: "late_torques".into(), op: Op::Le, bound: 0.0 });
@@ -132,7 +146,8 @@ mod tests {
         assert_eq!((c[3].op, c[3].bound), (Op::Ge, -2.0));
         assert_eq!((c[4].op, c[5].op), (Op::Lt, Op::Eq));
         assert_eq!(c[1].to_string(), "round_trip_us.p99<=500");
-        assert_eq!(parse("").unwrap(), vec![]);
+        assert_eq!(parse("a<=0.0e-5,b>=-0")?.iter().map(|c| c.bound).collect::<Vec<_>>(), [0.0, 0.0]);
+        Ok(())
     }
 
     #[test]
@@ -144,7 +159,15 @@ mod tests {
         for bad in ["a<=", "a<=x", "a<=nan", "a<=inf", "a<=<=1"] {
             assert_eq!(parse(bad), Err(CriteriaError::BadBound(bad.into())), "{bad}");
         }
-        assert_eq!(parse(&"a<=1,".repeat(65)), Err(CriteriaError::TooMany));
+        assert_eq!(parse(&["a<=1"; 65].join(",")), Err(CriteriaError::TooMany));
+        // nothing to check is not a pass
+        for empty in ["", " ", ",", "a<=0,,a<=0", "a<=0,"] {
+            assert_eq!(parse(empty), Err(CriteriaError::Empty), "{empty:?}");
+        }
+        // a bound that reads as another number is not the criterion written
+        for tiny in ["a<=1e-400", "a<=5e-324", "a>=-1e-301"] {
+            assert_eq!(parse(tiny), Err(CriteriaError::BoundUnderflows(tiny.into())), "{tiny}");
+        }
         assert_eq!(parse(&"a".repeat(5000)), Err(CriteriaError::TooLong));
         assert!(CriteriaError::NoOperator("x".into()).to_string().starts_with("--criteria: "));
     }

@@ -578,14 +578,15 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
         let text = serde_json::to_string_pretty(v).map_err(|e| Fail::Failed(e.to_string()))? + "\n";
         runtime::files::replace_file(&out.join(name), &text).map_err(|e| Fail::Failed(e.to_string()))
     };
+    summary.insert("provenance".into(), json!(s.provenance));
+    summary.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
+    timing.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
+    // judged on every figure the files will hold (provenance and schema_version included)
     let verdicts = criteria::judge(&s.criteria, &Value::Object(summary.clone()), &Value::Object(timing.clone()));
     summary.insert(
         "criteria".into(),
         verdicts.iter().map(|v| json!({"criterion": v.criterion.to_string(), "value": v.value, "pass": v.pass})).collect(),
     );
-    summary.insert("provenance".into(), json!(s.provenance));
-    summary.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
-    timing.insert("schema_version".into(), json!(shared::records::SCHEMA_VERSION));
     write("summary.json", &summary)?;
     write("timing.json", &timing)?;
     let plot_errors = if cli.no_plots { Vec::new() } else { draw(out, &final_plant_dir, &final_ctl_dir, realtime, config) };
@@ -644,7 +645,7 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
     }
     let codes: Vec<Option<i32>> = procs.iter().map(|p| p.status.and_then(|s| s.code())).collect();
     let mut code = exit_code(signalled, ran_clean, &codes, !failed.is_empty());
-    let report = report_md::ReportMd { dir: out, exit_code: code, screen: &screen, verdicts: &verdicts, config_toml: &s.config_toml, provenance: &s.provenance };
+    let report = report_md::ReportMd { dir: out, exit_code: code, screen: &screen, verdicts: &verdicts, config_toml: &s.config_toml, provenance: &s.provenance, figures: !cli.no_plots };
     if let Err(e) = report_md::write(&report) {
         eprintln!("rehearse: {}: {e}", out.join("report.md").display());
         if matches!(code, 0 | EXIT_CRITERIA_FAILED) {

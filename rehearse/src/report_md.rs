@@ -16,6 +16,8 @@ pub(crate) struct ReportMd<'a> {
     pub verdicts: &'a [Verdict],
     pub config_toml: &'a str,
     pub provenance: &'a Provenance,
+    /// The figures were drawn (not `--no-plots`).
+    pub figures: bool,
 }
 
 /// The verdict line of an exit code (the codes of `rehearse --help`).
@@ -65,11 +67,12 @@ pub(crate) fn write(r: &ReportMd<'_>) -> std::io::Result<()> {
     md.push_str(r.config_toml.trim_end_matches('\n'));
     md.push_str("\n```\n\n## Provenance\n\n");
     md.push_str(&r.provenance.markdown_table());
-    md.push_str(
+    md.push_str(&format!(
         "\n## Files\n\n`summary.json` (every figure, `criteria`, `provenance`), `timing.json` (latency percentiles), \
-         `trajectory.csv`, `*.hist.txt` (latency histograms), `*.png`, `config.toml`; `plant/` and `controller/` hold each \
+         `trajectory.csv`, `*.hist.txt` (latency histograms){}, `config.toml`; `plant/` and `controller/` hold each \
          process's own outputs.\n",
-    );
+        if r.figures { ", `*.png`" } else { "" }
+    ));
     runtime::files::write_atomic(&r.dir.join("report.md"), &md)
 }
 
@@ -98,7 +101,7 @@ mod tests {
         }
         let verdicts = judge(&parse("late_torques<=0,round_trip_us.p99<=500").unwrap(), &json!({"late_torques": 3}), &json!({}));
         let p = Provenance::collect("rehearse test", &["rehearse".into()], std::time::SystemTime::now());
-        let r = ReportMd { dir: &dir, exit_code: 5, screen: "  tracking     gamma0 371.886\n", verdicts: &verdicts, config_toml: "[simulation]\nperiod_s = 0.1\n", provenance: &p };
+        let r = ReportMd { dir: &dir, exit_code: 5, screen: "  tracking     gamma0 371.886\n", verdicts: &verdicts, config_toml: "[simulation]\nperiod_s = 0.1\n", provenance: &p, figures: true };
         write(&r).unwrap();
         let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
         assert!(md.contains("**FAIL: 2 of 2 criteria failed; every process succeeded** (exit 5)."), "{md}");

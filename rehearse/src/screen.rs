@@ -239,7 +239,8 @@ fn timing_table(screen: &mut String, timing: &Map<String, Value>) {
 
 /// Where the outputs and the recording are, and each pass criterion's verdict.
 fn outputs_lines(screen: &mut String, i: &Inputs<'_>) {
-    say!(screen, "  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm, *.png; plant/ and controller/ hold each process's own", i.out.display());
+    let figures = if i.cli.no_plots { "" } else { ", *.png" };
+    say!(screen, "  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm{figures}; plant/ and controller/ hold each process's own", i.out.display());
     if let Some(r) = i.recording {
         say!(screen, "  recording    {} (recorder exit {}); replay: controller replay {} --config {}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
     }
