@@ -14,7 +14,6 @@ mod host;
 mod tap;
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::mpsc;
@@ -378,7 +377,8 @@ impl Outputs {
             }
         };
         if let Some(json) = json {
-            let _ = writeln!(std::io::stdout().lock(), "{{\"topic\":\"{topic}\",\"log_time\":{recv_ns},\"message\":{}}}", String::from_utf8_lossy(&json));
+            // a failed write is kept for the exit code; the recording goes on
+            runtime::println!("{{\"topic\":\"{topic}\",\"log_time\":{recv_ns},\"message\":{}}}", String::from_utf8_lossy(&json));
         }
         match (self.file.as_mut(), o) {
             (Some(f), Observed::State(s)) => f.write_state(s, recv_ns),
@@ -393,7 +393,7 @@ impl Outputs {
         }
         if self.hz && now.saturating_sub(self.last_hz) >= 1_000_000_000 {
             let window_s = now.saturating_sub(self.last_hz) as f64 / 1e9;
-            let _ = writeln!(std::io::stdout().lock(), "{} | {}", self.state_rate.line(window_s), self.torque_rate.line(window_s));
+            runtime::println!("{} | {}", self.state_rate.line(window_s), self.torque_rate.line(window_s));
             self.last_hz = now;
         }
         Ok(())
@@ -402,12 +402,15 @@ impl Outputs {
 
 fn main() -> ExitCode {
     let cli: Cli = runtime::cli::parse_command_line();
-    match run(&cli) {
-        Ok(End::Done) => ExitCode::SUCCESS,
-        Ok(End::Signalled) => ExitCode::from(signals::exit_code()),
+    let code = match run(&cli) {
+        Ok(End::Done) => 0,
+        Ok(End::Signalled) => signals::exit_code(),
         Err(e) => {
             eprintln!("recorder: {e}");
-            ExitCode::from(e.code())
+            e.code()
         }
-    }
+    };
+    // --echo / --hz lines that could not be written (a full disk; a reader that left is no
+    // failure): exit 1 once the recording is complete
+    ExitCode::from(runtime::stdout::exit_code_with_output_written("recorder", code))
 }

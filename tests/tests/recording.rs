@@ -550,6 +550,48 @@ fn recording_a_realtime_run_with_a_tap_leaves_late_torques_at_zero() {
     assert!(!hz.is_empty() && hz.iter().all(|l| l.contains("Hz") && l.contains("torque:") && l.contains("latency")), "{text}");
 }
 
+/// `recorder --echo --hz` whose standard output is a full disk records its file whole and
+/// then exits 1 naming standard output; to a reader that went away it is no failure (exit 0).
+#[test]
+fn an_echo_to_a_full_disk_exits_1_after_the_recording_and_a_reader_that_left_is_no_failure() {
+    let dir = TempDir::new("recfull");
+    let prefix = unique_prefix("recfull");
+    let gone = || {
+        let (reader, writer) = std::io::pipe().expect("a pipe");
+        drop(reader);
+        std::process::Stdio::from(writer)
+    };
+    let taps: Vec<(&str, i32, std::process::Child, PathBuf)> = [("a full disk", 1), ("a reader that went away", 0)]
+        .into_iter()
+        .map(|(to, code)| {
+            let (ready, file) = (dir.join(format!("tap{code}.ready")), dir.join(format!("tap{code}.mcap")));
+            let mut c = command("recorder");
+            c.args(["--prefix", &prefix, "--echo", "--hz", "--duration-s", "120", "--exit-after-final", "--ready-file"]).arg(&ready).arg("--out").arg(&file);
+            let out = if code == 1 { std::process::Stdio::from(std::fs::File::create("/dev/full").expect("/dev/full")) } else { gone() };
+            let child = c.stdout(out).stderr(std::process::Stdio::piped()).spawn().expect("recorder");
+            let start = Instant::now();
+            while !ready.exists() {
+                assert!(start.elapsed() < Duration::from_secs(30), "recorder to {to} did not subscribe");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            (to, code, child, file)
+        })
+        .collect();
+    expect_success("rehearse", &run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--duration", "1"])));
+    for (to, code, mut child, file) in taps {
+        let start = Instant::now();
+        while child.try_wait().expect("try_wait").is_none() {
+            assert!(start.elapsed() < Duration::from_secs(60), "recorder to {to} did not end after the run");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let out = child.wait_with_output().expect("recorder output");
+        expect_exit(&format!("recorder --echo to {to}"), &out, code, if code == 1 { &["standard output"] } else { &[] });
+        let rec = read_back(&file);
+        assert!(rec["error"].is_null(), "recorder to {to}: its file is whole: {}", rec["error"]);
+        assert_eq!(messages(&rec, &format!("{prefix}/labmate/state")).len(), 11, "recorder to {to}: every state recorded");
+    }
+}
+
 #[test]
 fn a_recording_follows_a_plant_restart() {
     let dir = TempDir::new("recre");
