@@ -435,6 +435,11 @@ fn replay(args: ReplayArgs) -> ExitCode {
     let prepared = (|| -> Result<_, String> {
         if let Some(out) = &args.out {
             check_replaceable(out, "replay report", |v| v.get("compared").is_some() && v.get("max_abs_du").is_some()).map_err(|e| e.to_string())?;
+            // its folder is made before the replay (as `table` makes its own), so a path that
+            // cannot be one is refused before the work, not after it
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).map_err(|e| format!("--out {}: cannot make its folder {}: {e}", out.display(), dir.display()))?;
+            }
         }
         let config = args.scenario.resolve().map_err(|e| e.to_string())?;
         if !(args.tolerance.is_finite() && args.tolerance >= 0.0) {

@@ -224,6 +224,13 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
     let (o, _) = replay(&dir.join("run/config.toml"), &[], &dir.join("never.json"));
     expect_exit("replay (not MCAP)", &o, 2, &["config.toml", "not an MCAP file"]);
     assert!(!dir.join("never.json").exists());
+    // --out in a folder not made yet: made first; under a file: refused before the replay
+    // (the IPM's gains differ from the recorded clarabel ones in the last digits: exit 1)
+    let (o, r) = replay(&file, &["--config", config, "--solver", "ipm"], &dir.join("new/folder/r.json"));
+    expect_exit("replay --out in a new folder", &o, 1, &[]);
+    assert_eq!(r["compared"].as_u64(), Some(STEPS as u64), "{r}");
+    let (o, _) = replay(&file, &["--config", config, "--solver", "clarabel"], &dir.join("run/config.toml/r.json"));
+    expect_exit("replay --out under a file", &o, 2, &["--out", "Not a directory"]);
     // --out replaces an earlier report (same.json, again), never the recording or the
     // configuration it was given
     let (o, _) = replay(&file, &["--config", config, "--solver", "clarabel"], &dir.join("same.json"));
