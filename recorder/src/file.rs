@@ -62,6 +62,8 @@ fn open_new(path: &Path) -> Result<File, NewFile> {
     match File::options().write(true).create_new(true).open(path) {
         Ok(f) => return Ok(f),
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        // `DIR/`: a directory named as a file
+        Err(e) if e.raw_os_error() == Some(libc::EISDIR) => return Err(NewFile::NotAFile("directory")),
         Err(e) => return Err(NewFile::Io(e)),
     }
     let ft = std::fs::symlink_metadata(path).map_err(NewFile::Io)?.file_type();

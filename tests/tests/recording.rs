@@ -635,12 +635,17 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
     testkit::mkfifo(&fifo);
     let ready_fifo = dir.join("ready.fifo");
     testkit::mkfifo(&ready_fifo);
+    let dir_slash = format!("{}/", dir.join("a-folder").display());
+    std::fs::create_dir(dir.join("a-folder")).unwrap();
     let cases: &[(&[&str], i32, &str)] = &[
         (&[], 2, "nothing to do"),
         (&["--out", exists.to_str().unwrap()], 2, "exists.mcap"),
         (&["--out", link.to_str().unwrap()], 2, "symbolic link"),
         (&["--out", dangling.to_str().unwrap()], 2, "symbolic link"),
         (&["--out", fifo.to_str().unwrap()], 2, "FIFO"),
+        // a directory, named with or without its trailing slash
+        (&["--out", dir_slash.as_str()], 2, "directory"),
+        (&["--out", dir_slash.trim_end_matches('/')], 2, "directory"),
         (&["--echo", "--ready-file", ready_fifo.to_str().unwrap()], 2, "--ready-file"),
         // an existing file would say "ready" before the recorder is, and would be truncated
         (&["--echo", "--ready-file", exists.to_str().unwrap()], 2, "--ready-file"),
