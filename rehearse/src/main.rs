@@ -637,6 +637,9 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
     }
 
     let ran_clean = all_ok && problems.is_empty();
+    // a signal during the merge: every output is written, and the exit code still says the
+    // run was asked to stop (128 + n, as documented)
+    let signalled = signalled.or_else(|| runtime::signals::stop_requested().then(runtime::signals::stop_signal));
     let failed: Vec<String> = verdicts.iter().filter(|v| !v.pass).map(|v| v.criterion.to_string()).collect();
     if signalled.is_none() && !ran_clean {
         eprintln!("rehearse: FAILED (plant {}, controller {})", screen::exit_codes(&plants), screen::exit_codes(&ctls));

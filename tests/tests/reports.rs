@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use testkit::{command, expect_exit, expect_success, read_json, run, unique_prefix, TempDir};
+use testkit::{command, expect_exit, expect_success, read_json, run, unique_prefix, Proc, TempDir};
 
 /// A short lockstep rehearsal (5 steps) on its own prefix, with the given output options.
 fn rehearse(out_args: &[&str], extra: &[&str]) -> std::process::Command {
@@ -107,7 +107,14 @@ fn a_closed_stdout_does_not_fail_the_run_or_lose_the_report() {
 #[test]
 fn malformed_criteria_are_bad_input_before_anything_starts() {
     let dir = TempDir::new("badcrit");
-    for (criteria, word) in [("late_torques=0", "no comparison"), ("late torques<=0", "figure name"), ("late_torques<=nan", "finite")] {
+    for (criteria, word) in [
+        ("late_torques=0", "no comparison"),
+        ("late torques<=0", "figure name"),
+        ("late_torques<=nan", "finite"),
+        ("", "empty item"),
+        ("late_torques<=0,", "empty item"),
+        ("late_torques<=1e-400", "too small"),
+    ] {
         let out_dir = dir.join("never");
         let t = Instant::now();
         let out = run("rehearse", rehearse(&["--out", out_dir.to_str().unwrap()], &["--criteria", criteria]));
@@ -248,4 +255,42 @@ fn offline_and_table_show_their_status_off_a_terminal_and_quiet_shows_none() {
             assert!(table_lines.iter().any(|l| l.contains(" levels, ") && l.contains(" s elapsed")), "{table}");
         }
     }
+}
+
+/// A stop asked for during the merge (SIGINT once the merged summary.json is written, while
+/// the figures are drawn): the merge goes on, every output is whole, and the exit code and
+/// the report's verdict say the run was stopped (130), not passed. A run whose merge ended
+/// before the signal could be sent (a very slow test thread) is tried again.
+#[test]
+fn a_signal_during_the_merge_exits_128_plus_n_with_every_output_whole() {
+    let dir = TempDir::new("lastsig");
+    for attempt in 0..5 {
+        let out_dir = dir.join(format!("run{attempt}"));
+        // figures on: the merge then takes a while (they are drawn after summary.json)
+        let mut c = command("rehearse");
+        c.args(["--duration", "0.5", "--solver", "ipm", "--prefix", &unique_prefix("lastsig"), "--out"]).arg(&out_dir);
+        let mut p = Proc::spawn("rehearse", c);
+        let t0 = Instant::now();
+        while !out_dir.join("summary.json").is_file() {
+            assert!(t0.elapsed() < Duration::from_secs(60), "the merge wrote no summary");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // still merging: the report (written once the exit code is decided) is not there yet
+        let merging = !out_dir.join("report.md").exists() && p.child.as_mut().is_some_and(|c| c.try_wait().ok().flatten().is_none());
+        if merging {
+            p.signal(libc::SIGINT);
+        }
+        let out = p.finish();
+        if !merging {
+            continue;
+        }
+        assert_eq!(out.status.code(), Some(130), "stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+        let summary = read_json(&out_dir.join("summary.json"));
+        assert!(summary["provenance"].is_object() && summary["criteria"].is_array(), "{summary}");
+        assert!(std::fs::read_dir(&out_dir).unwrap().flatten().any(|e| e.path().extension().is_some_and(|x| x == "png")), "the figures were drawn");
+        let report = read(&out_dir.join("report.md"));
+        assert!(report.contains("130"), "{report}");
+        return;
+    }
+    panic!("in 5 runs the merge always ended before the test could signal it");
 }
