@@ -493,6 +493,13 @@ impl Config {
         let s = &self.simulation;
         within("simulation.period_s", s.period_s, 1e-4, 10.0)?;
         positive("simulation.duration_s", s.duration_s)?;
+        if s.steps() == 0 {
+            // (5e-324 passes `positive` and would be a run of no step that reads as completed)
+            return Err(ConfigError::new(
+                "simulation.duration_s",
+                format!("{:?} s gives no control step of period {:?} s (--duration sets it too)", s.duration_s, s.period_s),
+            ));
+        }
         if s.duration_s / s.period_s > 1e7 {
             return Err(ConfigError::new(
                 "simulation.duration_s",
@@ -806,6 +813,12 @@ mod tests {
         let q1_asym = "[weights]\nq1 = [[1,0.5,0,0,0],[0,1,0,0,0],[0,0,1,0,0],[0,0,0,1,0],[0,0,0,0,1]]";
         assert_eq!(err(q1_asym).field, "weights.q1");
         assert!(err("[simulation]\ncases = []").field.starts_with("simulation.cases"));
+        // positive, but not one step long: no run at all
+        for tiny in ["5e-324", "1e-12"] {
+            let e = err(&format!("[simulation]\nduration_s = {tiny}"));
+            assert_eq!(e.field, "simulation.duration_s", "{e}");
+            assert!(e.to_string().contains("no control step"), "{e}");
+        }
     }
 
     /// A fixed-size array with more (or fewer) elements than it has is refused, naming the
