@@ -16,6 +16,7 @@
 //!
 //! The tests run one at a time (a lock): they measure real-time behaviour on a 2-core machine.
 
+use std::cell::RefCell;
 use std::io::Read;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -39,6 +40,74 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 fn serial() -> MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+thread_local! {
+    /// The scratch directories of the test running on this thread (its current attempt).
+    static SCRATCH_DIRS: RefCell<Vec<PathBuf>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A scratch directory, remembered so that a failed attempt's logs can be read.
+fn scratch(tag: &str) -> Scratch {
+    let d = Scratch::new(tag);
+    SCRATCH_DIRS.with(|v| v.borrow_mut().push(d.path().to_path_buf()));
+    d
+}
+
+/// Smallest allocation size taken as Zenoh's TLS abort rather than a real request: 1 TiB, far
+/// beyond this machine's memory; the one abort seen asked for 140058346680736 bytes (a pointer
+/// read as a length).
+const TORN_ALLOCATION_BYTES: u128 = 1 << 40;
+
+/// The log (under `dirs`) of a process that died of Zenoh's TLS abort: std's "memory allocation
+/// of N bytes failed" with an N no real request could have.
+fn upstream_tls_abort_log(dirs: &[PathBuf]) -> Option<(PathBuf, String)> {
+    fn walk(dir: &Path, found: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, found);
+            } else if p.extension().is_some_and(|x| x == "log") {
+                found.push(p);
+            }
+        }
+    }
+    let mut logs = Vec::new();
+    for d in dirs {
+        walk(d, &mut logs);
+    }
+    logs.into_iter().find_map(|p| {
+        let text = std::fs::read_to_string(&p).ok()?;
+        let line = text.lines().find(|l| {
+            l.strip_prefix("memory allocation of ")
+                .and_then(|rest| rest.strip_suffix(" bytes failed"))
+                .and_then(|n| n.parse::<u128>().ok())
+                .is_some_and(|n| n >= TORN_ALLOCATION_BYTES)
+        })?;
+        Some((p, line.to_string()))
+    })
+}
+
+/// Runs a two-host test, one at a time. Zenoh's TLS link can abort a bridge (a data race
+/// upstream, eclipse-zenoh/zenoh#2557; docs/security.md): when an attempt failed and a bridge's
+/// log shows exactly that abort, the test runs once more. Any other failure, or that abort
+/// twice, fails the test as it is.
+fn serially_tolerating_upstream_tls_abort(body: impl Fn()) {
+    let _s = serial();
+    for attempt in 1..=2 {
+        SCRATCH_DIRS.with(|v| v.borrow_mut().clear());
+        let failure = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(&body)) {
+            Ok(()) => return,
+            Err(failure) => failure,
+        };
+        let dirs = SCRATCH_DIRS.with(|v| v.borrow().clone());
+        match upstream_tls_abort_log(&dirs) {
+            Some((log, line)) if attempt == 1 => {
+                eprintln!("attempt 1 failed on Zenoh's TLS abort ({}: {line:?}; eclipse-zenoh/zenoh#2557), not on this project: running the test once more", log.display());
+            }
+            _ => std::panic::resume_unwind(failure),
+        }
+    }
 }
 
 fn bin_dir() -> PathBuf {
@@ -278,7 +347,7 @@ impl Layout {
     }
 
     fn with_link(tag: &str, link: Link) -> Layout {
-        let dir = Scratch::new(tag);
+        let dir = scratch(tag);
         let name = unique("t");
         let certs = Certs::make(dir.join("certs"), &name);
         Layout { hosts: Hosts::new(), dir, prefix_a: Prefix(unique("brA")), prefix_b: Prefix(unique("brB")), name, certs, link }
@@ -465,48 +534,49 @@ fn assert_outage_then_resumed(l: &Layout, min_held: u64) -> (u64, f64) {
 /// samples cross byte for byte (state, torque, every f64 bit).
 #[test]
 fn lockstep_over_the_bridge_equals_the_direct_loop() {
-    let _s = serial();
-    let l = Layout::new("lock");
-    lockstep_loop(&l, "20");
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("lock");
+        lockstep_loop(&l, "20");
 
-    let ps = l.json("plant/summary.json");
-    assert_eq!(ps["outcome"], "completed", "{ps}");
-    assert_eq!(u(&ps, "/answered"), 200);
-    let err = f(&ps, "/final_position_error_m");
-    assert!(err < 0.02, "final position error {err} m");
-    let a = l.json("bridge-a/bridge_summary.json");
-    let b = l.json("bridge-b/bridge_summary.json");
-    // 200 periods + the final sample, each way, nothing lost or refused
-    for (s, what) in [(&a, "plant-side"), (&b, "controller-side")] {
-        assert_eq!(s["role"], what);
-        assert_eq!(u(s, "/frames/sent"), 201, "{s}");
-        assert_eq!(u(s, "/frames/published"), 201, "{s}");
-        assert_eq!(u(s, "/frames/gaps") + u(s, "/frames/refused") + u(s, "/frames/put_errors"), 0, "{s}");
-        assert!(f(s, "/latency/zenoh_to_local_us/p50") > 0.0);
-    }
-    assert!(f(&a, "/latency/remote_round_trip_us/n") >= 200.0);
-    assert!(f(&b, "/latency/local_turnaround_us/n") >= 200.0);
-    // over mutually authenticated TLS, each pinning the other's name, nothing refused
-    for (s, own, peer) in [(&a, "plant-side", "controller-side"), (&b, "controller-side", "plant-side")] {
-        let sec = &s["security"];
-        assert_eq!(sec["transport"], "tls", "{s}");
-        assert_eq!(sec["own_common_name"].as_str(), Some(l.certs.cn(own).as_str()), "{s}");
-        assert_eq!(sec["peer_name"].as_str(), Some(l.certs.cn(peer).as_str()), "{s}");
-        assert_eq!(sec["refused"], serde_json::json!({"tls_handshakes": 0, "tls_connects": 0, "wrong_identity": 0, "second_peer": 0}), "{s}");
-    }
+        let ps = l.json("plant/summary.json");
+        assert_eq!(ps["outcome"], "completed", "{ps}");
+        assert_eq!(u(&ps, "/answered"), 200);
+        let err = f(&ps, "/final_position_error_m");
+        assert!(err < 0.02, "final position error {err} m");
+        let a = l.json("bridge-a/bridge_summary.json");
+        let b = l.json("bridge-b/bridge_summary.json");
+        // 200 periods + the final sample, each way, nothing lost or refused
+        for (s, what) in [(&a, "plant-side"), (&b, "controller-side")] {
+            assert_eq!(s["role"], what);
+            assert_eq!(u(s, "/frames/sent"), 201, "{s}");
+            assert_eq!(u(s, "/frames/published"), 201, "{s}");
+            assert_eq!(u(s, "/frames/gaps") + u(s, "/frames/refused") + u(s, "/frames/put_errors"), 0, "{s}");
+            assert!(f(s, "/latency/zenoh_to_local_us/p50") > 0.0);
+        }
+        assert!(f(&a, "/latency/remote_round_trip_us/n") >= 200.0);
+        assert!(f(&b, "/latency/local_turnaround_us/n") >= 200.0);
+        // over mutually authenticated TLS, each pinning the other's name, nothing refused
+        for (s, own, peer) in [(&a, "plant-side", "controller-side"), (&b, "controller-side", "plant-side")] {
+            let sec = &s["security"];
+            assert_eq!(sec["transport"], "tls", "{s}");
+            assert_eq!(sec["own_common_name"].as_str(), Some(l.certs.cn(own).as_str()), "{s}");
+            assert_eq!(sec["peer_name"].as_str(), Some(l.certs.cn(peer).as_str()), "{s}");
+            assert_eq!(sec["refused"], serde_json::json!({"tls_handshakes": 0, "tls_connects": 0, "wrong_identity": 0, "second_peer": 0}), "{s}");
+        }
 
-    let bridged = plant_rows(&l.dir.join("plant/plant.csv"));
-    let direct = plant_rows(&direct_lockstep(&l.dir.0, "20"));
-    assert_eq!(bridged.len(), direct.len());
-    for (x, y) in bridged.iter().zip(&direct) {
-        assert_eq!(x, y, "bridged and direct lockstep runs differ");
-    }
-    eprintln!(
-        "lockstep over {}: plant round trip p50 {:.0} us p99 {:.0} us",
-        if l.hosts.is_netns() { "netns" } else { "loopback" },
-        f(&ps, "/round_trip_us/p50"),
-        f(&ps, "/round_trip_us/p99")
-    );
+        let bridged = plant_rows(&l.dir.join("plant/plant.csv"));
+        let direct = plant_rows(&direct_lockstep(&l.dir.0, "20"));
+        assert_eq!(bridged.len(), direct.len());
+        for (x, y) in bridged.iter().zip(&direct) {
+            assert_eq!(x, y, "bridged and direct lockstep runs differ");
+        }
+        eprintln!(
+            "lockstep over {}: plant round trip p50 {:.0} us p99 {:.0} us",
+            if l.hosts.is_netns() { "netns" } else { "loopback" },
+            f(&ps, "/round_trip_us/p50"),
+            f(&ps, "/round_trip_us/p99")
+        );
+    });
 }
 
 /// Cutting the link (veth down; on loopback: SIGKILL of the controller-side bridge) in a
@@ -515,49 +585,50 @@ fn lockstep_over_the_bridge_equals_the_direct_loop() {
 /// and tracks again.
 #[test]
 fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
-    let _s = serial();
-    let l = Layout::new("cut");
-    let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
-    let mut bb2 = None;
-    match &l.hosts {
-        Hosts::Netns(n) => {
-            n.set_link(false).unwrap();
-            std::thread::sleep(Duration::from_millis(2500));
-            n.set_link(true).unwrap();
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("cut");
+        let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
+        let mut bb2 = None;
+        match &l.hosts {
+            Hosts::Netns(n) => {
+                n.set_link(false).unwrap();
+                std::thread::sleep(Duration::from_millis(2500));
+                n.set_link(true).unwrap();
+            }
+            Hosts::Loopback { .. } => {
+                bb.signal(libc::SIGKILL);
+                let _ = bb.wait(Duration::from_secs(5));
+                std::thread::sleep(Duration::from_millis(2500));
+                bb2 = Some(l.bridge("controller-side", "bridge-b2", &[]));
+            }
         }
-        Hosts::Loopback { .. } => {
-            bb.signal(libc::SIGKILL);
-            let _ = bb.wait(Duration::from_secs(5));
-            std::thread::sleep(Duration::from_millis(2500));
-            bb2 = Some(l.bridge("controller-side", "bridge-b2", &[]));
+        assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
+        assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
+        assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
+        match bb2.as_mut() {
+            Some(b2) => assert!(b2.stop(Duration::from_secs(10)).success(), "{}", b2.log_text()),
+            None => assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text()),
         }
-    }
-    assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
-    assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
-    assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
-    match bb2.as_mut() {
-        Some(b2) => assert!(b2.stop(Duration::from_secs(10)).success(), "{}", b2.log_text()),
-        None => assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text()),
-    }
 
-    // 2.5 s of cut at 20 periods/s: at least 40 periods without torque
-    let (held, err) = assert_outage_then_resumed(&l, 40);
-    let ps = l.json("plant/summary.json");
-    assert!(u(&ps, "/late_torques") >= 40, "{ps}");
+        // 2.5 s of cut at 20 periods/s: at least 40 periods without torque
+        let (held, err) = assert_outage_then_resumed(&l, 40);
+        let ps = l.json("plant/summary.json");
+        assert!(u(&ps, "/late_torques") >= 40, "{ps}");
 
-    let a = l.json("bridge-a/bridge_summary.json");
-    assert!(u(&a, "/link/remote_bridge_downs") >= 1, "{a}");
-    assert!(u(&a, "/link/remote_bridge_ups") >= 2, "{a}");
-    assert!(u(&a, "/link/endpoint_drops") >= 2 && u(&a, "/link/endpoint_creates") >= 2, "{a}");
-    let detect = a["link"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
-    // lease 1000 ms (+ scheduling); a killed bridge is seen at once (its TCP connection closes)
-    assert!(detect > 0.0 && detect < 1600.0, "loss detected after {detect} ms");
-    eprintln!(
-        "link cut over {}: held {held} periods, loss detected after {detect:.0} ms, round trip p50 {:.0} us p99 {:.0} us, final error {err:.2e} m",
-        if l.hosts.is_netns() { "netns (veth down 2.5 s)" } else { "loopback (bridge killed 2.5 s)" },
-        f(&ps, "/round_trip_us/p50"),
-        f(&ps, "/round_trip_us/p99")
-    );
+        let a = l.json("bridge-a/bridge_summary.json");
+        assert!(u(&a, "/link/remote_bridge_downs") >= 1, "{a}");
+        assert!(u(&a, "/link/remote_bridge_ups") >= 2, "{a}");
+        assert!(u(&a, "/link/endpoint_drops") >= 2 && u(&a, "/link/endpoint_creates") >= 2, "{a}");
+        let detect = a["link"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
+        // lease 1000 ms (+ scheduling); a killed bridge is seen at once (its TCP connection closes)
+        assert!(detect > 0.0 && detect < 1600.0, "loss detected after {detect} ms");
+        eprintln!(
+            "link cut over {}: held {held} periods, loss detected after {detect:.0} ms, round trip p50 {:.0} us p99 {:.0} us, final error {err:.2e} m",
+            if l.hosts.is_netns() { "netns (veth down 2.5 s)" } else { "loopback (bridge killed 2.5 s)" },
+            f(&ps, "/round_trip_us/p50"),
+            f(&ps, "/round_trip_us/p99")
+        );
+    });
 }
 
 /// SIGKILL of the plant-side bridge: the plant finds its controller dead (iceoryx2 dead-node
@@ -566,96 +637,137 @@ fn cutting_the_link_holds_the_plant_and_the_loop_resumes() {
 /// loop.
 #[test]
 fn killing_a_bridge_is_a_dead_peer_and_a_restart_resumes() {
-    // soon enough that the restarted bridge's cleanup of the killed one races the plant's scan
-    const RESTART_AFTER_MS: u64 = 500;
-    let _s = serial();
-    let l = Layout::new("kill");
-    let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
-    ba.signal(libc::SIGKILL);
-    let _ = ba.wait(Duration::from_secs(5));
-    std::thread::sleep(Duration::from_millis(RESTART_AFTER_MS));
-    let mut ba2 = l.bridge("plant-side", "bridge-a2", &[]);
-    assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
-    assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
-    assert!(ba2.stop(Duration::from_secs(10)).success(), "{}", ba2.log_text());
-    assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
+    serially_tolerating_upstream_tls_abort(|| {
+        // soon enough that the restarted bridge's cleanup of the killed one races the plant's scan
+        const RESTART_AFTER_MS: u64 = 500;
+        let l = Layout::new("kill");
+        let (mut ba, mut bb, mut ctl, mut plant) = running_realtime_loop(&l);
+        ba.signal(libc::SIGKILL);
+        let _ = ba.wait(Duration::from_secs(5));
+        std::thread::sleep(Duration::from_millis(RESTART_AFTER_MS));
+        let mut ba2 = l.bridge("plant-side", "bridge-a2", &[]);
+        assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
+        assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
+        assert!(ba2.stop(Duration::from_secs(10)).success(), "{}", ba2.log_text());
+        assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
 
-    // 50 ms periods: the plant holds at least until the restart
-    let (held, err) = assert_outage_then_resumed(&l, RESTART_AFTER_MS / 50);
-    let ps = l.json("plant/summary.json");
-    eprintln!(
-        "bridge kill: held {held} periods, skipped {}, controller found gone {:.0} ms after the last torque, final error {err:.2e} m",
-        u(&ps, "/skipped_periods"),
-        f(&ps, "/faults/max_peer_gone_ms")
-    );
-    let cs = l.json("controller/summary.json");
-    assert!(u(&cs, "/faults/plant_lost") >= 1, "the controller did not see the plant gone: {cs}");
-    let b = l.json("bridge-b/bridge_summary.json");
-    let a2 = l.json("bridge-a2/bridge_summary.json");
-    // The killed bridge went down and the restarted one (its own zenoh id) came up. Counts are
-    // lower bounds: a start-up on a loaded machine can outlast the 1 s lease once, which is a
-    // down and an up before any frame.
-    assert!(u(&b, "/link/remote_bridge_downs") >= 1, "{b}");
-    assert!(u(&b, "/link/remote_bridge_ups") >= 2, "{b}");
-    let restarted = format!("plant-side bridge {} connected", a2["zenoh_id"].as_str().unwrap());
-    assert!(bb.log_text().contains(&restarted), "no {restarted:?} in:\n{}", bb.log_text());
-    // the first loss seen while frames were flowing is the kill
-    let detect = b["link"]["loss_detect_ms"][0].as_f64().unwrap();
-    assert!(detect < 500.0, "a killed bridge was noticed after {detect} ms");
-    assert!(u(&a2, "/frames/published") >= 100, "{a2}");
-    // the killed bridge left its last checkpoint (at most 1 s old; it had forwarded for > 3 s)
-    let a = l.json("bridge-a/bridge_summary.json");
-    assert_eq!((a["outcome"].as_str(), a["exit_code"].as_i64()), (Some("running"), Some(-1)), "{a}");
-    assert!(u(&a, "/frames/sent") >= 20 && u(&a, "/frames/published") >= 20, "{a}");
-    assert!(f(&a, "/runtime_s") >= 2.0, "{a}");
+        // 50 ms periods: the plant holds at least until the restart
+        let (held, err) = assert_outage_then_resumed(&l, RESTART_AFTER_MS / 50);
+        let ps = l.json("plant/summary.json");
+        eprintln!(
+            "bridge kill: held {held} periods, skipped {}, controller found gone {:.0} ms after the last torque, final error {err:.2e} m",
+            u(&ps, "/skipped_periods"),
+            f(&ps, "/faults/max_peer_gone_ms")
+        );
+        let cs = l.json("controller/summary.json");
+        assert!(u(&cs, "/faults/plant_lost") >= 1, "the controller did not see the plant gone: {cs}");
+        let b = l.json("bridge-b/bridge_summary.json");
+        let a2 = l.json("bridge-a2/bridge_summary.json");
+        // The killed bridge went down and the restarted one (its own zenoh id) came up. Counts are
+        // lower bounds: a start-up on a loaded machine can outlast the 1 s lease once, which is a
+        // down and an up before any frame.
+        assert!(u(&b, "/link/remote_bridge_downs") >= 1, "{b}");
+        assert!(u(&b, "/link/remote_bridge_ups") >= 2, "{b}");
+        let restarted = format!("plant-side bridge {} connected", a2["zenoh_id"].as_str().unwrap());
+        assert!(bb.log_text().contains(&restarted), "no {restarted:?} in:\n{}", bb.log_text());
+        // the first loss seen while frames were flowing is the kill
+        let detect = b["link"]["loss_detect_ms"][0].as_f64().unwrap();
+        assert!(detect < 500.0, "a killed bridge was noticed after {detect} ms");
+        assert!(u(&a2, "/frames/published") >= 100, "{a2}");
+        // the killed bridge left its last checkpoint (at most 1 s old; it had forwarded for > 3 s)
+        let a = l.json("bridge-a/bridge_summary.json");
+        assert_eq!((a["outcome"].as_str(), a["exit_code"].as_i64()), (Some("running"), Some(-1)), "{a}");
+        assert!(u(&a, "/frames/sent") >= 20 && u(&a, "/frames/published") >= 20, "{a}");
+        assert!(f(&a, "/runtime_s") >= 2.0, "{a}");
+    });
 }
 
 /// A bridge built from another contract is refused by both sides with a clear message, before
 /// any sample flows.
 #[test]
 fn a_mismatched_peer_is_refused() {
-    let _s = serial();
-    let l = Layout::new("mismatch");
-    let mut ba = l.bridge("plant-side", "bridge-a", &["--pretend-contract-version", "99"]);
-    let mut bb = l.bridge("controller-side", "bridge-b", &[]);
-    let sa = ba.wait(Duration::from_secs(30));
-    let sb = bb.wait(Duration::from_secs(30));
-    assert_eq!((sa.code(), sb.code()), (Some(6), Some(6)), "a:\n{}\nb:\n{}", ba.log_text(), bb.log_text());
-    let log = bb.log_text();
-    assert!(log.contains("refusing the peer") && log.contains("c99-") && log.contains("contract version 1"), "{log}");
-    let b = l.json("bridge-b/bridge_summary.json");
-    assert_eq!(b["outcome"], "refused_peer");
-    assert_eq!(u(&b, "/link/endpoint_creates"), 0);
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("mismatch");
+        let mut ba = l.bridge("plant-side", "bridge-a", &["--pretend-contract-version", "99"]);
+        let mut bb = l.bridge("controller-side", "bridge-b", &[]);
+        let sa = ba.wait(Duration::from_secs(30));
+        let sb = bb.wait(Duration::from_secs(30));
+        assert_eq!((sa.code(), sb.code()), (Some(6), Some(6)), "a:\n{}\nb:\n{}", ba.log_text(), bb.log_text());
+        let log = bb.log_text();
+        assert!(log.contains("refusing the peer") && log.contains("c99-") && log.contains("contract version 1"), "{log}");
+        let b = l.json("bridge-b/bridge_summary.json");
+        assert_eq!(b["outcome"], "refused_peer");
+        assert_eq!(u(&b, "/link/endpoint_creates"), 0);
+    });
 }
 
 /// The far end unreachable: the local process sees no peer, as if the controller never came.
 #[test]
 fn an_unreachable_far_end_looks_like_no_controller() {
-    let _s = serial();
-    let l = Layout::new("unreach");
-    // only the plant side runs; nothing listens for it
-    let mut c = l.hosts.cmd('a', "bridge");
-    c.args(["--role", "plant-side", "--prefix", &l.prefix_a.0, "--name", &l.name, "--max-runtime-s", "90"])
-        .args(["--connect", &l.hosts.endpoint()])
-        .args(l.certs.args("plant-side"))
-        .arg("--out")
-        .arg(l.dir.join("bridge-a"));
-    let mut ba = Proc::spawn("bridge-a", c, &l.dir.0);
-    // The plant lives only 2 s: start it once the bridge watches the prefix (on a loaded
-    // machine, starting Zenoh can take longer than the plant's whole life).
-    ba.wait_for_log("bridge: plant-side on prefix", Duration::from_secs(60));
-    let mut pc = l.hosts.cmd('a', "plant");
-    pc.args(["--prefix", &l.prefix_a.0, "--controller-timeout-s", "2", "--duration", "1"]).arg("--out").arg(l.dir.join("plant"));
-    let mut plant = Proc::spawn("plant", pc, &l.dir.0);
-    let st = plant.wait(Duration::from_secs(30));
-    assert!(!st.success());
-    assert!(plant.log_text().contains("did not appear"), "{}", plant.log_text());
-    assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
-    let a = l.json("bridge-a/bridge_summary.json");
-    assert_eq!(a["outcome"], "stopped", "{a}");
-    assert_eq!(u(&a, "/link/remote_bridge_ups"), 0);
-    assert_eq!(u(&a, "/link/local_peer_ups"), 1, "{a}");
-    assert_eq!(u(&a, "/frames/sent"), 0);
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("unreach");
+        // only the plant side runs; nothing listens for it
+        let mut c = l.hosts.cmd('a', "bridge");
+        c.args(["--role", "plant-side", "--prefix", &l.prefix_a.0, "--name", &l.name, "--max-runtime-s", "90"])
+            .args(["--connect", &l.hosts.endpoint()])
+            .args(l.certs.args("plant-side"))
+            .arg("--out")
+            .arg(l.dir.join("bridge-a"));
+        let mut ba = Proc::spawn("bridge-a", c, &l.dir.0);
+        // The plant lives only 2 s: start it once the bridge watches the prefix (on a loaded
+        // machine, starting Zenoh can take longer than the plant's whole life).
+        ba.wait_for_log("bridge: plant-side on prefix", Duration::from_secs(60));
+        let mut pc = l.hosts.cmd('a', "plant");
+        pc.args(["--prefix", &l.prefix_a.0, "--controller-timeout-s", "2", "--duration", "1"]).arg("--out").arg(l.dir.join("plant"));
+        let mut plant = Proc::spawn("plant", pc, &l.dir.0);
+        let st = plant.wait(Duration::from_secs(30));
+        assert!(!st.success());
+        assert!(plant.log_text().contains("did not appear"), "{}", plant.log_text());
+        assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
+        let a = l.json("bridge-a/bridge_summary.json");
+        assert_eq!(a["outcome"], "stopped", "{a}");
+        assert_eq!(u(&a, "/link/remote_bridge_ups"), 0);
+        assert_eq!(u(&a, "/link/local_peer_ups"), 1, "{a}");
+        assert_eq!(u(&a, "/frames/sent"), 0);
+    });
+}
+
+/// The retry is for Zenoh's TLS abort only: a failure whose logs show it runs once more, any
+/// other failure (a small failed allocation, the abort twice, no log at all) is the test's.
+#[test]
+fn only_the_upstream_tls_abort_earns_a_second_attempt() {
+    struct Attempts {
+        made: std::cell::Cell<u32>,
+        dirs: RefCell<Vec<PathBuf>>,
+    }
+    fn failing_with<'a>(log_line: &'static str, a: &'a Attempts, fail_on: u32) -> impl Fn() + 'a {
+        move || {
+            a.made.set(a.made.get() + 1);
+            if a.made.get() <= fail_on {
+                let dir = scratch("retry"); // kept on the panic, as a failing attempt's is
+                a.dirs.borrow_mut().push(dir.path().to_path_buf());
+                std::fs::write(dir.join("bridge-plant.log"), format!("connected\n{log_line}\n")).unwrap();
+                panic!("attempt {} failed", a.made.get());
+            }
+        }
+    }
+    let torn = "memory allocation of 140058346680736 bytes failed";
+    let cases: [(&str, u32, bool, u32); 4] = [
+        // (log line, attempts that fail, test passes, attempts made)
+        (torn, 1, true, 2),
+        (torn, 2, false, 2),
+        ("memory allocation of 4096 bytes failed", 1, false, 1),
+        ("thread 'main' panicked", 1, false, 1),
+    ];
+    for (line, fail_on, passes, made) in cases {
+        let a = Attempts { made: std::cell::Cell::new(0), dirs: RefCell::new(Vec::new()) };
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| serially_tolerating_upstream_tls_abort(failing_with(line, &a, fail_on))));
+        for d in a.dirs.borrow().iter() {
+            let _ = std::fs::remove_dir_all(d);
+        }
+        assert_eq!(outcome.is_ok(), passes, "{line:?} failing {fail_on} attempt(s)");
+        assert_eq!(a.made.get(), made, "{line:?} failing {fail_on} attempt(s)");
+    }
 }
 
 /// Bad arguments: exit 2, the message names the option.
@@ -684,7 +796,7 @@ fn bad_arguments_exit_2_naming_the_option() {
     // --zenoh-config is an input file like the others: bounded, never a FIFO or a device, and
     // a parse error does not echo the file (it read /dev/zero to 24 GB, blocked for ever on a
     // FIFO, and printed a 100 MB file back)
-    let dir = Scratch::new("zcfg");
+    let dir = scratch("zcfg");
     let fifo = dir.join("z.json5");
     testkit::mkfifo(&fifo);
     let big = dir.join("big.json5");
@@ -736,44 +848,45 @@ fn netns_possible() -> bool {
 /// one-host rehearsal's to the last digit, and the report adds the bridges' own latencies.
 #[test]
 fn rehearse_on_two_hosts_tracks_the_paper_scenario_like_one_host_and_reports_the_bridge() {
-    let _s = serial();
-    let dir = Scratch::new("rh2");
-    let layout = if netns_possible() { "netns" } else { "loopback" };
-    let (code1, log1, one, _) = rehearse(&dir, "one", &["--solver", "ipm"]);
-    assert_eq!(code1, Some(0), "{log1}");
-    let (code2, log2, two, timing) = rehearse(&dir, "two", &["--solver", "ipm", "--two-host", layout]);
-    assert_eq!(code2, Some(0), "{log2}");
-    let (one, two, timing) = (one.unwrap(), two.unwrap(), timing.unwrap());
-    for k in ["gamma0", "settle_time_s", "final_position_error_m", "max_input_norm", "steps", "plant_answered", "plant_final_state"] {
-        assert_eq!(one[k], two[k], "{k}: one host {} vs two hosts {}", one[k], two[k]);
-    }
-    assert!(f(&two, "/final_position_error_m") < 0.02, "{two}");
-    assert_eq!(two["two_host"]["layout"], layout);
-    // over TLS by default, with the throw-away certificates made for the run
-    assert_eq!(two["two_host"]["transport"], "tls", "{}", two["two_host"]);
-    assert!(dir.join("two/tls/ca.pem").is_file() && dir.join("two/tls/plant-side.key").is_file());
-    for side in ["plant_side", "controller_side"] {
-        assert_eq!(two["two_host"][side]["refused"]["tls_handshakes"], 0, "{}", two["two_host"]);
-    }
-    // 200 periods + the final sample each way, none lost, on prefixes of their own
-    assert_eq!(u(&two, "/two_host/plant_side/frames_sent"), 201, "{}", two["two_host"]);
-    assert_eq!(u(&two, "/two_host/controller_side/frames_sent"), 201, "{}", two["two_host"]);
-    assert_eq!(u(&two, "/two_host/plant_side/frame_gaps") + u(&two, "/two_host/controller_side/frame_gaps"), 0);
-    let bridges = two["exit_codes_all"]["bridges"].as_array().unwrap();
-    assert_eq!(bridges.len(), 2);
-    assert!(bridges.iter().all(|b| b["exit"] == 0), "{bridges:?}");
-    assert!(u(&timing, "/bridge/plant_side/remote_round_trip_us/n") >= 200, "{timing}");
-    assert!(u(&timing, "/bridge/controller_side/local_turnaround_us/n") >= 200, "{timing}");
-    // the part beyond host A is part of the plant's round trip
-    assert!(f(&timing, "/bridge/plant_side/remote_round_trip_us/p50") < f(&timing, "/round_trip_us/p50"), "{timing}");
-    assert!(log2.contains("two hosts") && log2.contains("A beyond host A") && log2.contains("B controller"), "{log2}");
-    eprintln!(
-        "rehearse two hosts ({layout}, lockstep): round trip p50 {:.0} us p99 {:.0} us (one host {:.0} / {:.0} us)",
-        f(&timing, "/round_trip_us/p50"),
-        f(&timing, "/round_trip_us/p99"),
-        f(&one, "/timing/round_trip_us/p50"),
-        f(&one, "/timing/round_trip_us/p99")
-    );
+    serially_tolerating_upstream_tls_abort(|| {
+        let dir = scratch("rh2");
+        let layout = if netns_possible() { "netns" } else { "loopback" };
+        let (code1, log1, one, _) = rehearse(&dir, "one", &["--solver", "ipm"]);
+        assert_eq!(code1, Some(0), "{log1}");
+        let (code2, log2, two, timing) = rehearse(&dir, "two", &["--solver", "ipm", "--two-host", layout]);
+        assert_eq!(code2, Some(0), "{log2}");
+        let (one, two, timing) = (one.unwrap(), two.unwrap(), timing.unwrap());
+        for k in ["gamma0", "settle_time_s", "final_position_error_m", "max_input_norm", "steps", "plant_answered", "plant_final_state"] {
+            assert_eq!(one[k], two[k], "{k}: one host {} vs two hosts {}", one[k], two[k]);
+        }
+        assert!(f(&two, "/final_position_error_m") < 0.02, "{two}");
+        assert_eq!(two["two_host"]["layout"], layout);
+        // over TLS by default, with the throw-away certificates made for the run
+        assert_eq!(two["two_host"]["transport"], "tls", "{}", two["two_host"]);
+        assert!(dir.join("two/tls/ca.pem").is_file() && dir.join("two/tls/plant-side.key").is_file());
+        for side in ["plant_side", "controller_side"] {
+            assert_eq!(two["two_host"][side]["refused"]["tls_handshakes"], 0, "{}", two["two_host"]);
+        }
+        // 200 periods + the final sample each way, none lost, on prefixes of their own
+        assert_eq!(u(&two, "/two_host/plant_side/frames_sent"), 201, "{}", two["two_host"]);
+        assert_eq!(u(&two, "/two_host/controller_side/frames_sent"), 201, "{}", two["two_host"]);
+        assert_eq!(u(&two, "/two_host/plant_side/frame_gaps") + u(&two, "/two_host/controller_side/frame_gaps"), 0);
+        let bridges = two["exit_codes_all"]["bridges"].as_array().unwrap();
+        assert_eq!(bridges.len(), 2);
+        assert!(bridges.iter().all(|b| b["exit"] == 0), "{bridges:?}");
+        assert!(u(&timing, "/bridge/plant_side/remote_round_trip_us/n") >= 200, "{timing}");
+        assert!(u(&timing, "/bridge/controller_side/local_turnaround_us/n") >= 200, "{timing}");
+        // the part beyond host A is part of the plant's round trip
+        assert!(f(&timing, "/bridge/plant_side/remote_round_trip_us/p50") < f(&timing, "/round_trip_us/p50"), "{timing}");
+        assert!(log2.contains("two hosts") && log2.contains("A beyond host A") && log2.contains("B controller"), "{log2}");
+        eprintln!(
+            "rehearse two hosts ({layout}, lockstep): round trip p50 {:.0} us p99 {:.0} us (one host {:.0} / {:.0} us)",
+            f(&timing, "/round_trip_us/p50"),
+            f(&timing, "/round_trip_us/p99"),
+            f(&one, "/timing/round_trip_us/p50"),
+            f(&one, "/timing/round_trip_us/p99")
+        );
+    });
 }
 
 /// Checks common to the two rehearsed link faults: the plant's watchdog tripped within the
@@ -800,45 +913,46 @@ fn assert_tripped_and_resumed(s: &Value, what: &str) {
 /// dead controller and the loop resumes. Without namespaces, link-cut is refused (exit 2).
 #[test]
 fn rehearse_on_two_hosts_a_cut_link_or_a_killed_bridge_trips_the_watchdog_and_the_loop_resumes() {
-    let _s = serial();
-    let dir = Scratch::new("rhf");
-    let common = ["--solver", "ipm", "--mode", "realtime", "--time-scale", "2", "--duration", "30", "--fault-step", "40"];
-    if netns_possible() {
+    serially_tolerating_upstream_tls_abort(|| {
+        let dir = scratch("rhf");
+        let common = ["--solver", "ipm", "--mode", "realtime", "--time-scale", "2", "--duration", "30", "--fault-step", "40"];
+        if netns_possible() {
+            let mut args = common.to_vec();
+            args.extend(["--two-host", "netns", "--fault", "link-cut", "--fault-ms", "1500"]);
+            let (code, log, s, _) = rehearse(&dir, "cut", &args);
+            assert_eq!(code, Some(0), "{log}");
+            let s = s.unwrap();
+            assert_eq!(s["faults"]["kill"]["victim"], "link");
+            assert_tripped_and_resumed(&s, "link cut");
+            // the bridges saw the link go (after the lease) and come back
+            for side in ["plant_side", "controller_side"] {
+                assert!(u(&s, &format!("/two_host/{side}/remote_bridge_downs")) >= 1, "{}", s["two_host"]);
+                assert!(u(&s, &format!("/two_host/{side}/remote_bridge_ups")) >= 2, "{}", s["two_host"]);
+            }
+            let loss = s["two_host"]["plant_side"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
+            assert!((900.0..1600.0).contains(&loss), "link loss reported {loss} ms after the last frame (lease 1000 ms)");
+            eprintln!("rehearse link cut: safe state {:.0} ms after the cut, loss reported after {loss:.0} ms", f(&s, "/faults/kill/kill_to_safe_state_ms"));
+        } else {
+            let mut args = common.to_vec();
+            args.extend(["--two-host", "loopback", "--fault", "link-cut"]);
+            let (code, log, _, _) = rehearse(&dir, "cut", &args);
+            assert_eq!(code, Some(2), "{log}");
+            assert!(log.contains("--fault link-cut") && log.contains("veth"), "{log}");
+        }
+        // restarted after the default 500 ms: the restarted bridge's clean-up of the killed one
+        // races the plant's dead-node scan, which runs off the plant's loop thread
         let mut args = common.to_vec();
-        args.extend(["--two-host", "netns", "--fault", "link-cut", "--fault-ms", "1500"]);
-        let (code, log, s, _) = rehearse(&dir, "cut", &args);
+        args.extend(["--two-host", "auto", "--fault", "bridge-crash"]);
+        let (code, log, s, _) = rehearse(&dir, "crash", &args);
         assert_eq!(code, Some(0), "{log}");
         let s = s.unwrap();
-        assert_eq!(s["faults"]["kill"]["victim"], "link");
-        assert_tripped_and_resumed(&s, "link cut");
-        // the bridges saw the link go (after the lease) and come back
-        for side in ["plant_side", "controller_side"] {
-            assert!(u(&s, &format!("/two_host/{side}/remote_bridge_downs")) >= 1, "{}", s["two_host"]);
-            assert!(u(&s, &format!("/two_host/{side}/remote_bridge_ups")) >= 2, "{}", s["two_host"]);
-        }
-        let loss = s["two_host"]["plant_side"]["loss_detect_ms"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(0.0, f64::max);
-        assert!((900.0..1600.0).contains(&loss), "link loss reported {loss} ms after the last frame (lease 1000 ms)");
-        eprintln!("rehearse link cut: safe state {:.0} ms after the cut, loss reported after {loss:.0} ms", f(&s, "/faults/kill/kill_to_safe_state_ms"));
-    } else {
-        let mut args = common.to_vec();
-        args.extend(["--two-host", "loopback", "--fault", "link-cut"]);
-        let (code, log, _, _) = rehearse(&dir, "cut", &args);
-        assert_eq!(code, Some(2), "{log}");
-        assert!(log.contains("--fault link-cut") && log.contains("veth"), "{log}");
-    }
-    // restarted after the default 500 ms: the restarted bridge's clean-up of the killed one
-    // races the plant's dead-node scan, which runs off the plant's loop thread
-    let mut args = common.to_vec();
-    args.extend(["--two-host", "auto", "--fault", "bridge-crash"]);
-    let (code, log, s, _) = rehearse(&dir, "crash", &args);
-    assert_eq!(code, Some(0), "{log}");
-    let s = s.unwrap();
-    assert_eq!(s["faults"]["kill"]["victim"], "bridge-plant-side");
-    assert_tripped_and_resumed(&s, "bridge crash");
-    let bridges = s["exit_codes_all"]["bridges"].as_array().unwrap();
-    let exits: Vec<(String, u64)> = bridges.iter().map(|b| (b["role"].as_str().unwrap().to_string(), b["exit"].as_u64().unwrap())).collect();
-    assert!(exits.contains(&("bridge-plant-side".into(), 137)) && exits.iter().filter(|e| e.1 == 0).count() == 2, "{exits:?}");
-    eprintln!("rehearse bridge crash: safe state {:.0} ms after the kill", f(&s, "/faults/kill/kill_to_safe_state_ms"));
+        assert_eq!(s["faults"]["kill"]["victim"], "bridge-plant-side");
+        assert_tripped_and_resumed(&s, "bridge crash");
+        let bridges = s["exit_codes_all"]["bridges"].as_array().unwrap();
+        let exits: Vec<(String, u64)> = bridges.iter().map(|b| (b["role"].as_str().unwrap().to_string(), b["exit"].as_u64().unwrap())).collect();
+        assert!(exits.contains(&("bridge-plant-side".into(), 137)) && exits.iter().filter(|e| e.1 == 0).count() == 2, "{exits:?}");
+        eprintln!("rehearse bridge crash: safe state {:.0} ms after the kill", f(&s, "/faults/kill/kill_to_safe_state_ms"));
+    });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -889,92 +1003,93 @@ fn validity(from_year: i64, to_year: i64) -> bridge::certs::Validity {
 /// runs exactly as the direct one, bit for bit.
 #[test]
 fn rogue_peers_get_no_sample_and_send_no_torque_and_a_second_peer_is_refused() {
-    let _s = serial();
-    let l = Layout::new("rogue");
-    let (ca, ctl_cn, plant_cn, now) = (l.certs.ca(), l.certs.cn("controller-side"), l.certs.cn("plant-side"), bridge::certs::Validity::days_from_now(30));
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("rogue");
+        let (ca, ctl_cn, plant_cn, now) = (l.certs.ca(), l.certs.cn("controller-side"), l.certs.cn("plant-side"), bridge::certs::Validity::days_from_now(30));
 
-    let mut ba = l.bridge("plant-side", "bridge-a", &[]);
-    ba.wait_for_log("bridge: plant-side on prefix", Duration::from_secs(60));
-    let mut plant = l.plant(&["--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "120"]);
+        let mut ba = l.bridge("plant-side", "bridge-a", &[]);
+        ba.wait_for_log("bridge: plant-side on prefix", Duration::from_secs(60));
+        let mut plant = l.plant(&["--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "120"]);
 
-    let wrong = ca.issue(&l.certs.cn("intruder"), now).unwrap();
-    let rogues: [(&str, Vec<String>, &str); 4] = [
-        ("no-cert", [rogue_files(&l, "no-cert", &wrong, &plant_cn), vec!["--pretend-tls".into(), "no-certificate".into()]].concat(), "/security/refused/tls_handshakes"),
-        (
-            "self-signed",
-            [rogue_files(&l, "self-signed", &bridge::certs::self_signed(&ctl_cn, now).unwrap(), &plant_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
-            "/security/refused/tls_handshakes",
-        ),
-        (
-            "expired",
-            [rogue_files(&l, "expired", &ca.issue(&ctl_cn, validity(2001, 2002)).unwrap(), &plant_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
-            "/security/refused/tls_handshakes",
-        ),
-        ("wrong-name", rogue_files(&l, "wrong-name", &wrong, &plant_cn), "/security/refused/wrong_identity"),
-    ];
-    let mut seen: std::collections::BTreeMap<&str, u64> = Default::default();
-    for (tag, security, key) in &rogues {
-        let prefix = Prefix(unique("brR"));
+        let wrong = ca.issue(&l.certs.cn("intruder"), now).unwrap();
+        let rogues: [(&str, Vec<String>, &str); 4] = [
+            ("no-cert", [rogue_files(&l, "no-cert", &wrong, &plant_cn), vec!["--pretend-tls".into(), "no-certificate".into()]].concat(), "/security/refused/tls_handshakes"),
+            (
+                "self-signed",
+                [rogue_files(&l, "self-signed", &bridge::certs::self_signed(&ctl_cn, now).unwrap(), &plant_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
+                "/security/refused/tls_handshakes",
+            ),
+            (
+                "expired",
+                [rogue_files(&l, "expired", &ca.issue(&ctl_cn, validity(2001, 2002)).unwrap(), &plant_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
+                "/security/refused/tls_handshakes",
+            ),
+            ("wrong-name", rogue_files(&l, "wrong-name", &wrong, &plant_cn), "/security/refused/wrong_identity"),
+        ];
+        let mut seen: std::collections::BTreeMap<&str, u64> = Default::default();
+        for (tag, security, key) in &rogues {
+            let prefix = Prefix(unique("brR"));
+            let mut c = l.hosts.cmd('b', "controller");
+            c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-controller")));
+            let mut ctl = Proc::spawn(&format!("rogue-{tag}-controller"), c, &l.dir.0);
+            let out = format!("rogue-{tag}");
+            let mut rogue = l.bridge_on("controller-side", &prefix.0, &out, security, &[]);
+            let before = *seen.get(key).unwrap_or(&0);
+            let now_count = wait_count(&l, "bridge-a", key, before + 1, Duration::from_secs(45), &mut ba);
+            seen.insert(key, now_count);
+            // a few more of its attempts, then it goes
+            std::thread::sleep(Duration::from_millis(1500));
+            assert!(rogue.stop(Duration::from_secs(10)).success(), "{}", rogue.log_text());
+            ctl.signal(libc::SIGTERM);
+            let _ = ctl.wait(Duration::from_secs(10));
+            let r = l.json(&format!("{out}/bridge_summary.json"));
+            assert_eq!(u(&r, "/frames/received"), 0, "{tag}: the rogue got samples: {r}");
+            assert_eq!(u(&r, "/link/remote_bridge_ups"), 0, "{tag}: the rogue saw the plant-side bridge: {r}");
+            assert_eq!(u(&r, "/link/remote_peer_ups"), 0, "{tag}: the rogue saw the plant: {r}");
+            let a = l.json("bridge-a/bridge_summary.json");
+            assert_eq!((u(&a, "/frames/received"), u(&a, "/link/endpoint_creates"), u(&a, "/link/remote_bridge_ups")), (0, 0, 0), "{tag}: {a}");
+            eprintln!("rogue {tag}: refused ({key} = {now_count}): {}", a["security"]["last_refusal"]);
+        }
+
+        // the real controller-side bridge, first without its controller
+        let mut bb = l.bridge("controller-side", "bridge-b", &[]);
+        wait_count(&l, "bridge-a", "/link/remote_bridge_ups", 1, Duration::from_secs(45), &mut ba);
+        // a copy of it (same certificate and key) with a controller of its own: one session only
+        let prefix = Prefix(unique("brS"));
         let mut c = l.hosts.cmd('b', "controller");
-        c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-controller")));
-        let mut ctl = Proc::spawn(&format!("rogue-{tag}-controller"), c, &l.dir.0);
-        let out = format!("rogue-{tag}");
-        let mut rogue = l.bridge_on("controller-side", &prefix.0, &out, security, &[]);
-        let before = *seen.get(key).unwrap_or(&0);
-        let now_count = wait_count(&l, "bridge-a", key, before + 1, Duration::from_secs(45), &mut ba);
-        seen.insert(key, now_count);
-        // a few more of its attempts, then it goes
+        c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join("second-controller"));
+        let mut ctl2 = Proc::spawn("second-controller", c, &l.dir.0);
+        let mut second = l.bridge_on("controller-side", &prefix.0, "second", &l.certs.args("controller-side"), &[]);
+        let n = wait_count(&l, "bridge-a", "/security/refused/second_peer", 1, Duration::from_secs(45), &mut ba);
         std::thread::sleep(Duration::from_millis(1500));
-        assert!(rogue.stop(Duration::from_secs(10)).success(), "{}", rogue.log_text());
-        ctl.signal(libc::SIGTERM);
-        let _ = ctl.wait(Duration::from_secs(10));
-        let r = l.json(&format!("{out}/bridge_summary.json"));
-        assert_eq!(u(&r, "/frames/received"), 0, "{tag}: the rogue got samples: {r}");
-        assert_eq!(u(&r, "/link/remote_bridge_ups"), 0, "{tag}: the rogue saw the plant-side bridge: {r}");
-        assert_eq!(u(&r, "/link/remote_peer_ups"), 0, "{tag}: the rogue saw the plant: {r}");
+        assert!(second.stop(Duration::from_secs(10)).success(), "{}", second.log_text());
+        ctl2.signal(libc::SIGTERM);
+        let _ = ctl2.wait(Duration::from_secs(10));
+        let s2 = l.json("second/bridge_summary.json");
+        assert_eq!((u(&s2, "/frames/received"), u(&s2, "/link/remote_bridge_ups")), (0, 0), "the second peer got through: {s2}");
+        eprintln!("second peer refused ({n} attempts)");
+
+        // now the real controller: the loop runs
+        let mut ctl = l.controller(&["--duration", "20"]);
+        assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
+        assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
+        assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
+        assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
         let a = l.json("bridge-a/bridge_summary.json");
-        assert_eq!((u(&a, "/frames/received"), u(&a, "/link/endpoint_creates"), u(&a, "/link/remote_bridge_ups")), (0, 0, 0), "{tag}: {a}");
-        eprintln!("rogue {tag}: refused ({key} = {now_count}): {}", a["security"]["last_refusal"]);
-    }
-
-    // the real controller-side bridge, first without its controller
-    let mut bb = l.bridge("controller-side", "bridge-b", &[]);
-    wait_count(&l, "bridge-a", "/link/remote_bridge_ups", 1, Duration::from_secs(45), &mut ba);
-    // a copy of it (same certificate and key) with a controller of its own: one session only
-    let prefix = Prefix(unique("brS"));
-    let mut c = l.hosts.cmd('b', "controller");
-    c.args(["run", "--prefix", &prefix.0, "--law", "offline-table", "--plant-timeout-s", "60"]).arg("--out").arg(l.dir.join("second-controller"));
-    let mut ctl2 = Proc::spawn("second-controller", c, &l.dir.0);
-    let mut second = l.bridge_on("controller-side", &prefix.0, "second", &l.certs.args("controller-side"), &[]);
-    let n = wait_count(&l, "bridge-a", "/security/refused/second_peer", 1, Duration::from_secs(45), &mut ba);
-    std::thread::sleep(Duration::from_millis(1500));
-    assert!(second.stop(Duration::from_secs(10)).success(), "{}", second.log_text());
-    ctl2.signal(libc::SIGTERM);
-    let _ = ctl2.wait(Duration::from_secs(10));
-    let s2 = l.json("second/bridge_summary.json");
-    assert_eq!((u(&s2, "/frames/received"), u(&s2, "/link/remote_bridge_ups")), (0, 0), "the second peer got through: {s2}");
-    eprintln!("second peer refused ({n} attempts)");
-
-    // now the real controller: the loop runs
-    let mut ctl = l.controller(&["--duration", "20"]);
-    assert!(plant.wait(LIMIT).success(), "plant:\n{}", plant.log_text());
-    assert!(ctl.wait(LIMIT).success(), "controller:\n{}", ctl.log_text());
-    assert!(ba.stop(Duration::from_secs(10)).success(), "{}", ba.log_text());
-    assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
-    let a = l.json("bridge-a/bridge_summary.json");
-    assert_eq!(u(&a, "/frames/received"), 201, "{a}");
-    // Only the real peer was ever seen: every session bridge-a logged is bridge-b's. (Its link
-    // may blink under load, a 1 s lease on two busy cores, and come back as the same peer:
-    // counted as another up, not another peer.)
-    let real = l.json("bridge-b/bridge_summary.json")["zenoh_id"].as_str().unwrap().to_string();
-    let sessions: Vec<String> = ba.log_text().lines().filter_map(|line| line.strip_prefix("bridge: controller-side bridge ")?.strip_suffix(" connected").map(str::to_string)).collect();
-    assert_eq!(sessions.len() as u64, u(&a, "/link/remote_bridge_ups"), "{a}\n{}", ba.log_text());
-    assert!(!sessions.is_empty() && sessions.iter().all(|id| *id == real), "a peer other than bridge-b ({real}) was seen: {sessions:?}");
-    assert_eq!(u(&a, "/link/endpoint_creates"), 1, "{a}");
-    assert!(u(&a, "/security/refused/tls_handshakes") >= 3 && u(&a, "/security/refused/wrong_identity") >= 1 && u(&a, "/security/refused/second_peer") >= 1, "{a}");
-    let bridged = plant_rows(&l.dir.join("plant/plant.csv"));
-    let direct = plant_rows(&direct_lockstep(&l.dir.0, "20"));
-    assert_eq!(bridged, direct, "the plant's run differs from the direct loop");
+        assert_eq!(u(&a, "/frames/received"), 201, "{a}");
+        // Only the real peer was ever seen: every session bridge-a logged is bridge-b's. (Its link
+        // may blink under load, a 1 s lease on two busy cores, and come back as the same peer:
+        // counted as another up, not another peer.)
+        let real = l.json("bridge-b/bridge_summary.json")["zenoh_id"].as_str().unwrap().to_string();
+        let sessions: Vec<String> = ba.log_text().lines().filter_map(|line| line.strip_prefix("bridge: controller-side bridge ")?.strip_suffix(" connected").map(str::to_string)).collect();
+        assert_eq!(sessions.len() as u64, u(&a, "/link/remote_bridge_ups"), "{a}\n{}", ba.log_text());
+        assert!(!sessions.is_empty() && sessions.iter().all(|id| *id == real), "a peer other than bridge-b ({real}) was seen: {sessions:?}");
+        assert_eq!(u(&a, "/link/endpoint_creates"), 1, "{a}");
+        assert!(u(&a, "/security/refused/tls_handshakes") >= 3 && u(&a, "/security/refused/wrong_identity") >= 1 && u(&a, "/security/refused/second_peer") >= 1, "{a}");
+        let bridged = plant_rows(&l.dir.join("plant/plant.csv"));
+        let direct = plant_rows(&direct_lockstep(&l.dir.0, "20"));
+        assert_eq!(bridged, direct, "the plant's run differs from the direct loop");
+    });
 }
 
 /// The connecting side refuses what it cannot verify: a listener with a self-signed
@@ -983,41 +1098,42 @@ fn rogue_peers_get_no_sample_and_send_no_torque_and_a_second_peer_is_refused() {
 /// does the controller behind the connecting bridge get a state.
 #[test]
 fn a_connecting_bridge_refuses_a_listener_it_cannot_verify() {
-    let _s = serial();
-    let l = Layout::new("rogue-listener");
-    let (ca, ctl_cn, plant_cn, now) = (l.certs.ca(), l.certs.cn("controller-side"), l.certs.cn("plant-side"), bridge::certs::Validity::days_from_now(30));
-    let mut ctl = l.controller(&["--duration", "20"]);
-    let mut bb = l.bridge("controller-side", "bridge-b", &[]);
-    let cases: [(&str, Vec<String>, &str); 2] = [
-        (
-            "self-signed",
-            [rogue_files(&l, "self-signed", &bridge::certs::self_signed(&plant_cn, now).unwrap(), &ctl_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
-            "/security/refused/tls_connects",
-        ),
-        ("wrong-name", rogue_files(&l, "wrong-name", &ca.issue(&l.certs.cn("intruder"), now).unwrap(), &ctl_cn), "/security/refused/wrong_identity"),
-    ];
-    for (tag, security, key) in &cases {
-        // a rogue plant side with a plant of its own, on its own prefix
-        let prefix = Prefix(unique("brR"));
-        let mut pc = l.hosts.cmd('a', "plant");
-        pc.args(["--prefix", &prefix.0, "--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-plant")));
-        let mut rplant = Proc::spawn(&format!("rogue-{tag}-plant"), pc, &l.dir.0);
-        let out = format!("rogue-{tag}");
-        let mut rogue = l.bridge_on("plant-side", &prefix.0, &out, security, &[]);
-        let n = wait_count(&l, "bridge-b", key, 1, Duration::from_secs(45), &mut bb);
-        std::thread::sleep(Duration::from_millis(1500));
-        assert!(rogue.stop(Duration::from_secs(10)).success(), "{}", rogue.log_text());
-        rplant.signal(libc::SIGTERM);
-        let _ = rplant.wait(Duration::from_secs(10));
-        let b = l.json("bridge-b/bridge_summary.json");
-        assert_eq!((u(&b, "/frames/received"), u(&b, "/link/remote_bridge_ups"), u(&b, "/link/endpoint_creates")), (0, 0, 0), "{tag}: {b}");
-        let r = l.json(&format!("{out}/bridge_summary.json"));
-        assert_eq!((u(&r, "/frames/received"), u(&r, "/link/remote_bridge_ups")), (0, 0), "{tag}: the rogue got through: {r}");
-        eprintln!("rogue listener {tag}: refused by the connecting bridge ({key} = {n}): {}", b["security"]["last_refusal"]);
-    }
-    assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
-    ctl.signal(libc::SIGTERM);
-    let _ = ctl.wait(Duration::from_secs(10));
+    serially_tolerating_upstream_tls_abort(|| {
+        let l = Layout::new("rogue-listener");
+        let (ca, ctl_cn, plant_cn, now) = (l.certs.ca(), l.certs.cn("controller-side"), l.certs.cn("plant-side"), bridge::certs::Validity::days_from_now(30));
+        let mut ctl = l.controller(&["--duration", "20"]);
+        let mut bb = l.bridge("controller-side", "bridge-b", &[]);
+        let cases: [(&str, Vec<String>, &str); 2] = [
+            (
+                "self-signed",
+                [rogue_files(&l, "self-signed", &bridge::certs::self_signed(&plant_cn, now).unwrap(), &ctl_cn), vec!["--pretend-tls".into(), "any-certificate".into()]].concat(),
+                "/security/refused/tls_connects",
+            ),
+            ("wrong-name", rogue_files(&l, "wrong-name", &ca.issue(&l.certs.cn("intruder"), now).unwrap(), &ctl_cn), "/security/refused/wrong_identity"),
+        ];
+        for (tag, security, key) in &cases {
+            // a rogue plant side with a plant of its own, on its own prefix
+            let prefix = Prefix(unique("brR"));
+            let mut pc = l.hosts.cmd('a', "plant");
+            pc.args(["--prefix", &prefix.0, "--mode", "lockstep", "--duration", "20", "--controller-timeout-s", "60"]).arg("--out").arg(l.dir.join(format!("rogue-{tag}-plant")));
+            let mut rplant = Proc::spawn(&format!("rogue-{tag}-plant"), pc, &l.dir.0);
+            let out = format!("rogue-{tag}");
+            let mut rogue = l.bridge_on("plant-side", &prefix.0, &out, security, &[]);
+            let n = wait_count(&l, "bridge-b", key, 1, Duration::from_secs(45), &mut bb);
+            std::thread::sleep(Duration::from_millis(1500));
+            assert!(rogue.stop(Duration::from_secs(10)).success(), "{}", rogue.log_text());
+            rplant.signal(libc::SIGTERM);
+            let _ = rplant.wait(Duration::from_secs(10));
+            let b = l.json("bridge-b/bridge_summary.json");
+            assert_eq!((u(&b, "/frames/received"), u(&b, "/link/remote_bridge_ups"), u(&b, "/link/endpoint_creates")), (0, 0, 0), "{tag}: {b}");
+            let r = l.json(&format!("{out}/bridge_summary.json"));
+            assert_eq!((u(&r, "/frames/received"), u(&r, "/link/remote_bridge_ups")), (0, 0), "{tag}: the rogue got through: {r}");
+            eprintln!("rogue listener {tag}: refused by the connecting bridge ({key} = {n}): {}", b["security"]["last_refusal"]);
+        }
+        assert!(bb.stop(Duration::from_secs(10)).success(), "{}", bb.log_text());
+        ctl.signal(libc::SIGTERM);
+        let _ = ctl.wait(Duration::from_secs(10));
+    });
 }
 
 /// Without certificates and without `--insecure` the bridge does not start (exit 2, naming
@@ -1026,7 +1142,7 @@ fn a_connecting_bridge_refuses_a_listener_it_cannot_verify() {
 /// the exit codes.
 #[test]
 fn missing_or_unusable_certificates_exit_2_at_once_and_damage_nothing() {
-    let dir = Scratch::new("tlsargs");
+    let dir = scratch("tlsargs");
     let certs = Certs::make(dir.join("certs"), "cli");
     let run = |args: &[String]| {
         let t0 = Instant::now();
@@ -1122,46 +1238,47 @@ fn missing_or_unusable_certificates_exit_2_at_once_and_damage_nothing() {
 /// to compare them).
 #[test]
 fn tls_and_plain_tcp_in_the_same_run_track_alike_and_insecure_is_named() {
-    let _s = serial();
-    let dir = Scratch::new("tlsvstcp");
-    let direct = plant_rows(&direct_lockstep(&dir.0, "120"));
-    let (mut figures, mut layout) = (Vec::new(), "");
-    for (i, link) in [Link::Tls, Link::Insecure].into_iter().enumerate() {
-        let l = Layout::with_link(&format!("lat{i}"), link);
-        layout = if l.hosts.is_netns() { "netns" } else { "loopback" };
-        let (ba, bb) = lockstep_loop(&l, "120");
-        assert_eq!(plant_rows(&l.dir.join("plant/plant.csv")), direct, "{link:?}: the bridged run differs from the direct one");
-        let (a, b, ps) = (l.json("bridge-a/bridge_summary.json"), l.json("bridge-b/bridge_summary.json"), l.json("plant/summary.json"));
-        for (s, log) in [(&a, ba), (&b, bb)] {
-            match link {
-                Link::Insecure => {
-                    assert_eq!((s["security"]["transport"].as_str(), s["security"]["insecure"].as_bool()), (Some("tcp-insecure"), Some(true)), "{s}");
-                    assert!(log.contains("WARNING: --insecure") && log.contains("link INSECURE plain TCP"), "{log}");
+    serially_tolerating_upstream_tls_abort(|| {
+        let dir = scratch("tlsvstcp");
+        let direct = plant_rows(&direct_lockstep(&dir.0, "120"));
+        let (mut figures, mut layout) = (Vec::new(), "");
+        for (i, link) in [Link::Tls, Link::Insecure].into_iter().enumerate() {
+            let l = Layout::with_link(&format!("lat{i}"), link);
+            layout = if l.hosts.is_netns() { "netns" } else { "loopback" };
+            let (ba, bb) = lockstep_loop(&l, "120");
+            assert_eq!(plant_rows(&l.dir.join("plant/plant.csv")), direct, "{link:?}: the bridged run differs from the direct one");
+            let (a, b, ps) = (l.json("bridge-a/bridge_summary.json"), l.json("bridge-b/bridge_summary.json"), l.json("plant/summary.json"));
+            for (s, log) in [(&a, ba), (&b, bb)] {
+                match link {
+                    Link::Insecure => {
+                        assert_eq!((s["security"]["transport"].as_str(), s["security"]["insecure"].as_bool()), (Some("tcp-insecure"), Some(true)), "{s}");
+                        assert!(log.contains("WARNING: --insecure") && log.contains("link INSECURE plain TCP"), "{log}");
+                    }
+                    Link::Tls => {
+                        assert_eq!((s["security"]["transport"].as_str(), s["security"]["insecure"].as_bool()), (Some("tls"), Some(false)), "{s}");
+                        assert!(s["security"]["own_sha256"].as_str().is_some_and(|f| f.len() == 95), "{s}");
+                        assert!(!log.contains("INSECURE"), "{log}");
+                    }
                 }
-                Link::Tls => {
-                    assert_eq!((s["security"]["transport"].as_str(), s["security"]["insecure"].as_bool()), (Some("tls"), Some(false)), "{s}");
-                    assert!(s["security"]["own_sha256"].as_str().is_some_and(|f| f.len() == 95), "{s}");
-                    assert!(!log.contains("INSECURE"), "{log}");
-                }
+                let r = &s["security"]["refused"];
+                assert_eq!((u(r, "/tls_handshakes"), u(r, "/wrong_identity"), u(r, "/second_peer")), (0, 0, 0), "{s}");
             }
-            let r = &s["security"]["refused"];
-            assert_eq!((u(r, "/tls_handshakes"), u(r, "/wrong_identity"), u(r, "/second_peer")), (0, 0, 0), "{s}");
+            figures.push(format!(
+                "{:<8} plant round trip p50 {:>4.0} p99 {:>5.0} us | A beyond host A p50 {:>4.0} p99 {:>5.0} | A bridge put p50 {:>3.0} p99 {:>4.0} | B zenoh->ctl p50 {:>3.0} p99 {:>4.0}",
+                if link == Link::Tls { "tls" } else { "tcp" },
+                f(&ps, "/round_trip_us/p50"),
+                f(&ps, "/round_trip_us/p99"),
+                f(&a, "/latency/remote_round_trip_us/p50"),
+                f(&a, "/latency/remote_round_trip_us/p99"),
+                f(&a, "/latency/local_to_zenoh_us/p50"),
+                f(&a, "/latency/local_to_zenoh_us/p99"),
+                f(&b, "/latency/zenoh_to_local_us/p50"),
+                f(&b, "/latency/zenoh_to_local_us/p99"),
+            ));
         }
-        figures.push(format!(
-            "{:<8} plant round trip p50 {:>4.0} p99 {:>5.0} us | A beyond host A p50 {:>4.0} p99 {:>5.0} | A bridge put p50 {:>3.0} p99 {:>4.0} | B zenoh->ctl p50 {:>3.0} p99 {:>4.0}",
-            if link == Link::Tls { "tls" } else { "tcp" },
-            f(&ps, "/round_trip_us/p50"),
-            f(&ps, "/round_trip_us/p99"),
-            f(&a, "/latency/remote_round_trip_us/p50"),
-            f(&a, "/latency/remote_round_trip_us/p99"),
-            f(&a, "/latency/local_to_zenoh_us/p50"),
-            f(&a, "/latency/local_to_zenoh_us/p99"),
-            f(&b, "/latency/zenoh_to_local_us/p50"),
-            f(&b, "/latency/zenoh_to_local_us/p99"),
-        ));
-    }
-    eprintln!("lockstep, 1200 samples per run, {layout}:");
-    for l in figures {
-        eprintln!("  {l}");
-    }
+        eprintln!("lockstep, 1200 samples per run, {layout}:");
+        for l in figures {
+            eprintln!("  {l}");
+        }
+    });
 }
