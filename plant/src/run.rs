@@ -67,8 +67,10 @@ pub use shared::choice::LoopMode as Mode;
 /// Steps before the hot-path allocation count starts (connection set-up, first loans).
 pub const WARMUP_STEPS: u64 = 10;
 
-/// How long the plant waits for the answer to an interrupted run's final sample.
-const FINAL_WAIT_ON_STOP: Duration = Duration::from_secs(1);
+/// How long the plant waits for the answer to an interrupted run's final sample: a live
+/// controller acknowledges it without a solve, and a signal must end the plant within a second
+/// even when its controller hangs (the row is `final_missing` then).
+const FINAL_WAIT_ON_STOP: Duration = Duration::from_millis(500);
 
 /// Default lockstep watchdog floor: a healthy but slow solve (clarabel p99 ~0.2 s, more on a
 /// loaded machine) must not be mistaken for a fault.

@@ -703,6 +703,39 @@ fn an_interrupted_plant_is_not_a_completed_run_for_the_controller() {
     }
 }
 
+/// A signal ends the plant within a second even when its controller hangs (SIGSTOP): the plant
+/// waits a bounded time for the final sample's answer, records the row as `final_missing`,
+/// writes its outputs and exits 130 / 143.
+#[test]
+fn a_signal_ends_the_plant_within_a_second_when_its_controller_hangs() {
+    let dir = TempDir::new("hungstop");
+    for (mode, sig, code) in [("realtime", libc::SIGTERM, 143), ("lockstep", libc::SIGINT, 130)] {
+        let prefix = unique_prefix("hs");
+        let (pout, cout) = (dir.join(format!("p-{mode}")), dir.join(format!("c-{mode}")));
+        let ctl = Proc::spawn("controller", controller_cmd(&prefix, &cout, &[]));
+        let plant = Proc::spawn("plant", plant_cmd(&prefix, &pout, &["--mode", mode, "--duration", "600", "--controller-timeout-s", "120", "--lockstep-watchdog-s", "120"]));
+        wait_for_rows(&pout.join("plant.csv"), 10, &plant);
+        ctl.signal(libc::SIGSTOP);
+        let t0 = Instant::now();
+        plant.signal(sig);
+        let po = plant.finish();
+        let took = t0.elapsed();
+        ctl.signal(libc::SIGCONT);
+        ctl.signal(libc::SIGTERM);
+        let _ = ctl.finish();
+        assert_eq!(po.status.code(), Some(code), "{mode}: {}", stderr(&po));
+        assert!(took < Duration::from_secs(1), "{mode}: the plant took {took:?} to end on the signal");
+        eprintln!("{mode}: the plant ended {took:?} after the signal, its controller stopped");
+        let p = Csv::read(&pout.join("plant.csv"));
+        let last = p.rows.last().unwrap();
+        assert_eq!(last[p.col("torque")], "final_missing", "{mode}: {last:?}");
+        let flags: u32 = last[p.col("flags")].parse().unwrap();
+        assert_ne!(flags & state_flags::ABORTED, 0, "{mode}: the final sample says ABORTED");
+        let s = read_json(&pout.join("summary.json"));
+        assert_eq!(s["final_answered"], false, "{mode}: {s}");
+    }
+}
+
 /// What `kill -9` during start-up leaves in the prefix's iceoryx2 domain (a dead node without
 /// its details, a node without a monitor, a service definition "hanging in creation") is
 /// removed by the next run: afterwards no file of the prefix is left, under the root or in
