@@ -736,6 +736,63 @@ fn a_signal_ends_the_plant_within_a_second_when_its_controller_hangs() {
     }
 }
 
+/// `controller bench` with its round trips (iceoryx2 bare, with the recorder and with
+/// `--listen`, and a Unix socket) leaves no file of its prefixes, in /dev/shm or under the
+/// iceoryx2 root, and no peer process: each peer ends on SIGTERM and drops its ports and
+/// services. (SIGKILLed peers left their services' segments in /dev/shm, 4 to 11 a run.)
+#[test]
+fn bench_round_trips_leave_no_segment_and_no_peer() {
+    // the echo peer: SIGTERM ends it at once with exit 0, having dropped its ports
+    let prefix = unique_prefix("bre");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let mut c = command("controller");
+    c.args(["bench-echo", "--prefix", &prefix, "--wait", "block"]);
+    let echo = Proc::spawn("controller bench-echo", c);
+    {
+        let mut ep = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+        assert!(ep.wait_for_controller(Duration::from_secs(60)).unwrap(), "the echo peer never appeared");
+        let run = new_run_id();
+        ep.publish_state(&StateSample::new(run, 0, 0.0, [0.0; 5], 0)).unwrap();
+        assert!(wait_answer(&mut ep, run, Some(0)), "the echo peer did not answer");
+        let t0 = Instant::now();
+        echo.signal(libc::SIGTERM);
+        let o = echo.finish();
+        assert_eq!(o.status.code(), Some(0), "bench-echo on SIGTERM: {}", stderr(&o));
+        assert!(t0.elapsed() < Duration::from_secs(1), "bench-echo took {:?} to end", t0.elapsed());
+    }
+
+    let dir = TempDir::new("benchrt");
+    let out = dir.join("bench");
+    let mut c = command("controller");
+    c.args(["bench", "--states", "1", "--round-trips", "12", "--solvers", "ipm", "--quiet", "--out"]).arg(&out);
+    let bench = Proc::spawn("controller bench", c);
+    let tag = format!("bench{}x", bench.pid());
+    let o = bench.finish();
+    expect_success("controller bench", &o);
+    let root = runtime::iox_domain::default_root();
+    let mut left: Vec<PathBuf> = testkit::files_under(&root).into_iter().filter(|p| p.to_string_lossy().contains(&tag)).collect();
+    left.extend(std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().contains(&tag)));
+    assert!(left.is_empty(), "the bench left {left:?}");
+    let peers: Vec<String> = std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
+        .map(|c| String::from_utf8_lossy(&c).replace('\0', " "))
+        .filter(|c| c.contains(&tag))
+        .collect();
+    assert!(peers.is_empty(), "peers outlived the bench: {peers:?}");
+    let b = read_json(&out.join("bench.json"));
+    let rows: Vec<(String, String, u64)> = b["round_trip_us"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["transport"].as_str().unwrap().to_string(), r["wait"].as_str().unwrap().to_string(), r["n"].as_u64().unwrap()))
+        .collect();
+    for (transport, wait) in [("iceoryx2", "spin"), ("iceoryx2+rec", "spin"), ("iox2+rec lstn", "spin"), ("unix-stream", "spin"), ("iceoryx2", "block"), ("iox2 1kHz", "block"), ("iox2+lstn 1kHz", "block"), ("unix 1kHz", "block")] {
+        assert!(rows.iter().any(|r| r.0 == transport && r.1 == wait && r.2 >= 12), "no {transport} / {wait} row of 12 samples: {rows:?}");
+    }
+}
+
 /// What `kill -9` during start-up leaves in the prefix's iceoryx2 domain (a dead node without
 /// its details, a node without a monitor, a service definition "hanging in creation") is
 /// removed by the next run: afterwards no file of the prefix is left, under the root or in

@@ -16,8 +16,20 @@ use super::{BenchError, RoundTrip};
 
 struct ChildGuard(Child);
 
+/// How long a peer has to end on SIGTERM (dropping its iceoryx2 ports and services) before it
+/// is killed: a SIGKILLed peer leaves its services' segments in /dev/shm.
+const PEER_STOP_GRACE: Duration = Duration::from_secs(2);
+
 impl Drop for ChildGuard {
     fn drop(&mut self) {
+        // SAFETY: kill on our own, not yet reaped child.
+        unsafe {
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let give_up = Instant::now() + PEER_STOP_GRACE;
+        while matches!(self.0.try_wait(), Ok(None)) && Instant::now() < give_up {
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
@@ -202,12 +214,8 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
         }
     }
     drop(plant);
-    if let Some((mut child, file)) = recorder {
-        // SAFETY: kill on our own, not yet reaped child.
-        unsafe {
-            libc::kill(child.0.id() as libc::pid_t, libc::SIGTERM);
-        }
-        let _ = child.0.wait();
+    if let Some((child, file)) = recorder {
+        drop(child); // SIGTERM: the recorder finishes its file
         let _ = std::fs::remove_file(file);
     }
     Ok(true)
@@ -224,16 +232,20 @@ fn sleep_until_slot(start: Instant, k: u64) {
 pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
     let mode = if wait == "spin" { WaitMode::SpinThenBlock { spin_us: 1000 } } else { WaitMode::Block };
     let ipc = IpcConfig::new(prefix)?.with_wait(mode);
+    // SIGTERM from the bench ends the loop and drops the endpoint (its ports and services)
+    runtime::signals::install();
     let mut ctrl = ControllerEndpoint::new(&ipc)?;
     let run = new_run_id();
     loop {
-        match ctrl.wait_state(Duration::from_secs(5))? {
-            WaitResult::Received(s) => {
+        match ctrl.wait_state(Duration::from_secs(5)) {
+            Ok(WaitResult::Received(s)) => {
                 let t = TorqueSample::answering(&s, run, [0.0, 0.0], 0);
                 ctrl.publish_torque(&t)?;
             }
-            WaitResult::Interrupted => continue,
-            _ => return Ok(()),
+            Ok(WaitResult::Interrupted) | Err(runtime::ipc::IpcError::Interrupted) if runtime::signals::stop_requested() => return Ok(()),
+            Ok(WaitResult::Interrupted) => continue,
+            Err(e) => return Err(e.into()),
+            Ok(_) => return Ok(()),
         }
     }
 }
