@@ -389,6 +389,8 @@ fn bench(args: BenchArgs) -> ExitCode {
         exe,
         display: report::progress::Display::for_stderr(args.quiet),
     };
+    // a stop ends the bench at its next phase or sample, its peers ended (BenchError::Stopped)
+    runtime::signals::install();
     match bench::run_bench(&config, &opts) {
         Ok(report) => {
             print!("{}", bench::table_text(&report));
@@ -604,11 +606,17 @@ fn offline(args: OfflineArgs) -> ExitCode {
         config.simulation.duration_s,
         run.out.display()
     );
+    // a stop ends the run at its next step, the finished cases written (run_offline)
+    runtime::signals::install();
     match run_offline(&config, &run) {
         Ok(cases) => {
             print_summary(&cases);
             println!("\nwrote {}/summary.json, <case>/trajectory.csv, ue1.png, ue2.png, xy.png, position_error.png", run.out.display());
-            ExitCode::SUCCESS
+            // a signal during the last case's figures: every output is written, its code stays
+            match runtime::signals::stop_requested() {
+                true => ExitCode::from(runtime::signals::exit_code()),
+                false => ExitCode::SUCCESS,
+            }
         }
         Err(e) => {
             eprintln!("controller offline: {e}");

@@ -56,6 +56,10 @@ pub enum OfflineError {
     /// not writable): bad input.
     #[error(transparent)]
     OutDir(runtime::files::OutputError),
+    /// SIGINT/SIGTERM/SIGHUP ([`runtime::signals`]) ended the run at a step: `summary.json`
+    /// lists the `finished` cases, the running case's CSV holds the steps it ran.
+    #[error("stopped by a signal after {finished} finished case(s); summary.json lists them, the running case's trajectory.csv holds the steps it ran; no figures")]
+    Stopped { finished: usize },
 }
 
 impl OfflineError {
@@ -65,6 +69,7 @@ impl OfflineError {
         use runtime::files::OutputError;
         match self {
             OfflineError::OutDir(_) | OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. } | OutputError::HardLinked { .. }) => 2,
+            OfflineError::Stopped { .. } => runtime::signals::exit_code(),
             _ => 1,
         }
     }
@@ -196,11 +201,14 @@ pub fn simulate_monitored(
     let mut records = Vec::with_capacity(steps);
     for k in 0..steps {
         if let Some(period) = pace {
-            // Absolute schedule: sample k at start + k period, never bursting to catch up.
+            // Absolute schedule: sample k at start + k period, never bursting to catch up;
+            // slept in slices, so a stop does not wait out a long period (time scale 0.01: 10 s)
             let due = start + period * k as u32;
-            let now = std::time::Instant::now();
-            if due > now {
-                std::thread::sleep(due - now);
+            while let Some(rest) = due.checked_duration_since(std::time::Instant::now()).filter(|r| !r.is_zero()) {
+                if runtime::signals::stop_requested() {
+                    break;
+                }
+                std::thread::sleep(rest.min(std::time::Duration::from_millis(50)));
             }
         }
         let t = k as f64 * sim.period_s;
@@ -223,13 +231,20 @@ struct OfflineSummary<'a> {
 }
 
 /// Runs every case, writing `out/<case>/trajectory.csv`, `out/summary.json` and the figures.
-/// The summary is rewritten after each case, so an interrupted run leaves a valid file.
+/// The summary is rewritten after each case, so an interrupted run leaves a valid file; a
+/// stop ([`runtime::signals`], installed by the caller) ends the run at the next step with the
+/// summary of the finished cases written.
 pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSummary>, OfflineError> {
     // as every run's --out: not the folder of a live plant, controller or other offline run
     let _claim = runtime::files::OutDir::claim("--out", &run.out, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;
     let mut summaries = Vec::new();
     let mut all_records = Vec::new();
     for (i, case) in run.cases.iter().enumerate() {
+        if runtime::signals::stop_requested() {
+            // before the next case's files are made: an earlier run's stay as they were
+            write_summary(&run.out, &summaries)?;
+            return Err(OfflineError::Stopped { finished: summaries.len() });
+        }
         let name = case_name(case);
         let dir = run.out.join(&name);
         // a case folder is an output folder too: not a link, not a live run's
@@ -248,16 +263,31 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
         let mut monitor = AssuranceMonitor::new(config);
         let meter = report::progress::Meter::new("controller offline", "steps", config.simulation.steps() as u64, run.display);
         let case_label = format!("case {}/{}: {label}", i + 1, run.cases.len());
-        let records = simulate_monitored(
+        let ran = simulate_monitored(
             config,
             controller.as_mut(),
             &mut monitor,
             case,
-            |r| write_row(&mut csv, r),
+            |r| {
+                write_row(&mut csv, r)?;
+                match runtime::signals::stop_requested() {
+                    true => Err(std::io::Error::from(std::io::ErrorKind::Interrupted)),
+                    false => Ok(()),
+                }
+            },
             |k, _| meter.set(k as u64, || case_label.clone()),
             run.pace,
-        )
-        .map_err(OfflineError::io(&csv_path))?;
+        );
+        let records = match ran {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted && runtime::signals::stop_requested() => {
+                meter.finish(&format!("{case_label}; stopped by a signal"));
+                csv.flush().map_err(OfflineError::io(&csv_path))?;
+                // written now even before any case finished: never an earlier run's summary
+                write_summary(&run.out, &summaries)?;
+                return Err(OfflineError::Stopped { finished: summaries.len() });
+            }
+            other => other.map_err(OfflineError::io(&csv_path))?,
+        };
         meter.finish(&case_label);
         csv.flush().map_err(OfflineError::io(&csv_path))?;
         // The printed polytope's defect is structural: the same at every step.

@@ -736,6 +736,81 @@ fn a_signal_ends_the_plant_within_a_second_when_its_controller_hangs() {
     }
 }
 
+/// SIGINT or SIGTERM ends `controller offline`, `campaign` and `bench` at their next step or
+/// phase with exit 128 + n, and what they leave is consistent: whole rows of the steps and runs
+/// that ran, a summary of the finished work only (never an earlier run's), no figures; what an
+/// earlier run wrote and this one did not reach stays byte for byte. (They had no handler: a
+/// signal killed them between a new CSV and an earlier run's summary and figures.)
+#[test]
+fn a_signal_ends_offline_campaign_and_bench_keeping_whole_rows_and_a_summary_of_what_ran() {
+    let dir = TempDir::new("stopcmds");
+    let whole_rows = |path: &Path| {
+        let text = std::fs::read_to_string(path).unwrap();
+        assert!(text.ends_with('\n'), "{}: a cut last row", path.display());
+        let mut lines = text.lines();
+        let fields = lines.next().unwrap().split(',').count();
+        let rows: Vec<&str> = lines.collect();
+        assert!(rows.iter().all(|r| r.split(',').count() == fields), "{}: a row of another width", path.display());
+        rows.len()
+    };
+    let stop = |p: Proc, sig: i32, limit: Duration| -> Output {
+        let t0 = Instant::now();
+        p.signal(sig);
+        let o = p.finish();
+        assert!(t0.elapsed() < limit, "{}: {:?} to end on signal {sig}", stderr(&o), t0.elapsed());
+        o
+    };
+
+    // offline: an earlier complete run in the same --out, then one stopped in its first case
+    let off = dir.join("offline");
+    let mut c = command("controller");
+    c.args(["offline", "--solver", "ipm", "--duration", "1", "--quiet", "--out"]).arg(&off);
+    expect_success("controller offline", &run("controller offline", c));
+    let second_case = off.join("m1.250_i1.250/trajectory.csv");
+    let earlier = std::fs::read(&second_case).unwrap();
+    let mut c = command("controller");
+    c.args(["offline", "--solver", "ipm", "--duration", "5000", "--quiet", "--out"]).arg(&off);
+    let p = Proc::spawn("controller offline", c);
+    let first_case = off.join("m1.000_i1.000/trajectory.csv");
+    // the earlier run's first case had 11 lines: more is this run
+    wait_for_rows(&first_case, 20, &p);
+    let o = stop(p, libc::SIGTERM, Duration::from_secs(1));
+    expect_exit("controller offline", &o, 143, &["stopped by a signal", "0 finished case"]);
+    assert!(whole_rows(&first_case) >= 20);
+    assert_eq!(read_json(&off.join("summary.json"))["cases"].as_array().map(Vec::len), Some(0), "the summary lists the finished cases only");
+    assert_eq!(std::fs::read(&second_case).unwrap(), earlier, "a case the run did not reach is left as it was");
+
+    // campaign: the runs that finished are in both tables and in campaign.json, no figures
+    let camp = dir.join("campaign");
+    let mut c = command("controller");
+    c.args(["campaign", "--runs", "5000", "--quiet", "--out"]).arg(&camp);
+    let p = Proc::spawn("controller campaign", c);
+    wait_for_rows(&camp.join("campaign.csv"), 1, &p);
+    let o = stop(p, libc::SIGINT, Duration::from_secs(1));
+    expect_exit("controller campaign", &o, 130, &[]);
+    let rows = whole_rows(&camp.join("campaign.csv"));
+    assert_eq!(whole_rows(&camp.join("solver_times.csv")), rows);
+    let j = read_json(&camp.join("campaign.json"));
+    assert_eq!((j["runs"].as_u64(), j["stopped_by_signal"].as_i64()), (Some(rows as u64), Some(i64::from(libc::SIGINT))), "{j}");
+    assert!(rows >= 32 && rows < 5000, "{rows} runs");
+    assert_eq!(j["files"].as_array().map(Vec::len), Some(3), "{j}");
+    assert!(!camp.join("margin_map.png").exists(), "figures of a stopped campaign");
+
+    // bench: stopped in a phase, it writes nothing, and its earlier bench.json stays
+    let bench = dir.join("bench");
+    std::fs::create_dir_all(&bench).unwrap();
+    std::fs::write(bench.join("bench.json"), "an earlier bench\n").unwrap();
+    let mut c = command("controller");
+    c.args(["bench", "--solvers", "ipm", "--out"]).arg(&bench);
+    let mut p = Proc::spawn_with_stderr_file("controller bench", c, &dir.join("bench.log"));
+    p.wait_for_stderr("bench: online solve", Duration::from_secs(60));
+    // a phase runs to its next check: the ellipsoid table's build (about 3 s) is the longest
+    let o = stop(p, libc::SIGTERM, Duration::from_secs(10));
+    expect_exit("controller bench", &o, 143, &["stopped by a signal"]);
+    assert_eq!(std::fs::read_to_string(bench.join("bench.json")).unwrap(), "an earlier bench\n");
+    assert!(!bench.join("bench.txt").exists());
+}
+
 /// `controller bench` with its round trips (iceoryx2 bare, with the recorder and with
 /// `--listen`, and a Unix socket) leaves no file of its prefixes, in /dev/shm or under the
 /// iceoryx2 root, and no peer process: each peer ends on SIGTERM and drops its ports and

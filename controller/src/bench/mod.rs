@@ -53,14 +53,29 @@ pub enum BenchError {
     Peer(String),
     #[error(transparent)]
     Table(#[from] controller::table::TableError),
+    /// SIGINT/SIGTERM/SIGHUP ([`runtime::signals`]): the bench ends at its next phase or
+    /// sample, its peers ended, and writes nothing (an earlier bench.json stays as it was).
+    #[error("stopped by a signal; bench.json and bench.txt not written")]
+    Stopped,
 }
 
 impl BenchError {
-    /// 2 for bad input (an unusable `--out`), 1 for failures.
+    /// 128 + n after signal n, 2 for bad input (an unusable `--out`), 1 for failures.
     pub fn exit_code(&self) -> u8 {
         match self {
+            // a signal first (a wait it interrupted fails as IPC): as every labmate binary
+            _ if runtime::signals::stop_requested() => runtime::signals::exit_code(),
             BenchError::OutDir { .. } => 2,
             _ => 1,
+        }
+    }
+
+    /// Err([`BenchError::Stopped`]) once a stop was requested: checked between phases and
+    /// samples, so a signal ends the bench within about one solve.
+    pub(crate) fn unless_stopped() -> Result<(), BenchError> {
+        match runtime::signals::stop_requested() {
+            true => Err(BenchError::Stopped),
+            false => Ok(()),
         }
     }
 
@@ -329,6 +344,9 @@ fn time_solves(
     let (mut us, mut its, mut gammas) = (Vec::new(), Vec::new(), Vec::new());
     let (mut solved, mut infeasible, mut other) = (0, 0, 0);
     for data in problems {
+        if runtime::signals::stop_requested() {
+            break; // the next phase boundary ends the bench
+        }
         let start = Instant::now();
         let out = solve_and_verify(s.as_mut(), data, None, config.controller.verify_tolerance);
         us.push(start.elapsed().as_secs_f64() * 1e6);
@@ -521,8 +539,12 @@ fn measure_allocations(
         states[k]
     };
     for (solver, slot) in [(SolverKind::Clarabel, 0), (SolverKind::Ipm, 1)] {
+        BenchError::unless_stopped()?;
         let mut law = RhcController::new(config, spec, make_solver(solver), None);
         let v = allocs_per_call(5, 40, || {
+            if runtime::signals::stop_requested() {
+                return; // 45 clarabel solves take seconds; the figure is dropped below
+            }
             let (t, z) = next_state();
             std::hint::black_box(law.update(t, &z));
         });
@@ -532,6 +554,7 @@ fn measure_allocations(
             a.online_law_ipm = v;
         }
     }
+    BenchError::unless_stopped()?;
     if let Ok(table) = controller::table::EllipsoidTable::build_for_config(config, &spec) {
         let mut law = controller::table::TableController::new(config, spec, table, true)?;
         a.offline_law = allocs_per_call(10, 1000, || {
@@ -603,12 +626,15 @@ fn measure_allocations(
 /// closed-loop states and each is a few lines calling its own function.
 pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, BenchError> {
     std::fs::create_dir_all(&opts.out).map_err(|source| BenchError::OutDir { path: opts.out.clone(), source })?;
-    let say = |line: std::fmt::Arguments| {
+    // each phase starts here: a stop requested before it ends the bench
+    let say = |line: std::fmt::Arguments| -> Result<(), BenchError> {
+        BenchError::unless_stopped()?;
         if opts.display != report::progress::Display::Quiet {
             eprintln!("bench: {line}");
         }
+        Ok(())
     };
-    say(format_args!("closed-loop states of the paper scenario (reference-frame/independent, ipm, nominal plant)"));
+    say(format_args!("closed-loop states of the paper scenario (reference-frame/independent, ipm, nominal plant)"))?;
     let paper = model_spec(config, PAPER_PROBLEM.0, PAPER_PROBLEM.1);
     let mut states = closed_loop_states(config, paper)?;
     states.truncate(opts.states.max(1));
@@ -624,7 +650,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
             if solver == SolverKind::ClarabelRebuild && (f, v) != PAPER_PROBLEM {
                 continue;
             }
-            say(format_args!("online solve {} / {} / {} on {} states", f.name(), v.name(), solver.name(), states.len()));
+            say(format_args!("online solve {} / {} / {} on {} states", f.name(), v.name(), solver.name(), states.len()))?;
             let (fig, gammas) = time_solves(config, &problems, f, v, solver, opts.display);
             per_solver.push((solver, fig.p50, fig.p99, gammas));
             online.push(fig);
@@ -657,15 +683,15 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
             }
         }
         if with_ipm {
-            say(format_args!("ipm cold and warm starts, phases, on {} / {}", f.name(), v.name()));
+            say(format_args!("ipm cold and warm starts, phases, on {} / {}", f.name(), v.name()))?;
             ipm_figures(config, &problems, f, v, &mut ipm_warm_cold, &mut ipm_phases_us);
         }
     }
     if with_ipm {
-        say(format_args!("ipm kernels"));
+        say(format_args!("ipm kernels"))?;
     }
     let ipm_kernels_ns = if with_ipm { ipm_kernel_figures() } else { Vec::new() };
-    say(format_args!("offline-table step on the same states"));
+    say(format_args!("offline-table step on the same states"))?;
     let spec = paper;
     let offline_step_us = controller::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
         let mut law = controller::table::TableController::new(config, spec, table, true).ok()?;
@@ -679,7 +705,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         }
         Some(rec.stats())
     });
-    say(format_args!("assurance monitor step on the same states"));
+    say(format_args!("assurance monitor step on the same states"))?;
     let observations = assurance_observations(config, paper, &states);
     let mut assurance = controller::assurance::AssuranceMonitor::new(config);
     let mut rec = LatencyRecorder::new(0);
@@ -693,30 +719,32 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     }
     let assurance_step_us = rec.stats();
     let prefix = format!("bench{}x{}", std::process::id(), mono_now_ns() % 1_000_000_000);
-    say(format_args!("allocations per step"));
+    say(format_args!("allocations per step"))?;
     let allocations = measure_allocations(config, paper, &states, &observations, &format!("{prefix}a"))?;
     let mut round_trips = Vec::new();
     let mut recorder_p99_ratio = Vec::new();
     if !opts.skip_round_trip {
         for wait in ["spin", "block"] {
-            say(format_args!("round trip iceoryx2 ({wait}, back to back), {} samples, without and with the recorder, alternated", opts.round_trips));
+            say(format_args!("round trip iceoryx2 ({wait}, back to back), {} samples, without and with the recorder, alternated", opts.round_trips))?;
             recorder_pair(&opts.exe, &format!("{prefix}{wait}"), wait, opts.round_trips, false, &mut round_trips, &mut recorder_p99_ratio)?;
             if wait == "block" {
                 // as a 1 kHz loop: the recorder's work then fits between samples
-                say(format_args!("round trip iceoryx2 ({wait}, paced at 1 kHz), {} samples, without and with the recorder, alternated", opts.round_trips.min(3000)));
+                say(format_args!("round trip iceoryx2 ({wait}, paced at 1 kHz), {} samples, without and with the recorder, alternated", opts.round_trips.min(3000)))?;
                 recorder_pair(&opts.exe, &format!("{prefix}{wait}k"), wait, opts.round_trips.min(3000), true, &mut round_trips, &mut recorder_p99_ratio)?;
             }
-            say(format_args!("round trip unix socket ({wait}), {} samples", opts.round_trips));
+            say(format_args!("round trip unix socket ({wait}), {} samples", opts.round_trips))?;
             let path = std::env::temp_dir().join(format!("{prefix}{wait}.sock"));
             round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips, false)?);
             if wait == "block" {
                 // the baseline of the paced rows: a waiter that sleeps between samples wakes
                 // from idle, which costs both transports more than back to back
-                say(format_args!("round trip unix socket ({wait}, paced at 1 kHz), {} samples", opts.round_trips.min(3000)));
+                say(format_args!("round trip unix socket ({wait}, paced at 1 kHz), {} samples", opts.round_trips.min(3000)))?;
                 round_trips.push(uds_round_trip(&opts.exe, &path, wait, opts.round_trips.min(3000), true)?);
             }
         }
     }
+    // a phase cut short by a stop is no figure
+    BenchError::unless_stopped()?;
     let report = BenchReport {
         machine: machine(),
         states_from: format!("{} states of a closed-loop run of the paper scenario (nominal plant)", states.len()),

@@ -199,6 +199,8 @@ impl CampaignArgs {
 
 /// `controller campaign`.
 pub fn command(args: CampaignArgs) -> ExitCode {
+    // a stop ends the runs at their next step; the finished ones are written (run_campaign)
+    runtime::signals::install();
     let result = args.plan().and_then(|plan| {
         if !args.quiet {
             eprintln!(
@@ -215,7 +217,7 @@ pub fn command(args: CampaignArgs) -> ExitCode {
         run_campaign(&plan).map(|r| (plan, r))
     });
     match result {
-        Ok((plan, (outcome, timing))) => {
+        Ok((plan, super::CampaignEnd { outcome, timing, stopped_by_signal })) => {
             let share = |s: Option<f64>| s.map_or("-".into(), |v| format!("{:.1} %", 100.0 * v));
             println!(
                 "inside the design polytope: {} runs, settled by {} s: {} ({}), ||u|| <= u_max: {}, outside_design raised: {}",
@@ -233,8 +235,16 @@ pub fn command(args: CampaignArgs) -> ExitCode {
                 share(outcome.outside.share_settled),
                 outcome.outside.outside_design_detected
             );
-            println!("{} runs in {:.1} s on {} thread(s); wrote {}/campaign.csv, campaign.json, figures", outcome.runs, timing.wall_s, timing.threads, plan.out.display());
-            ExitCode::SUCCESS
+            if stopped_by_signal.is_some() {
+                println!("stopped by a signal after {} runs in {:.1} s; wrote {}/campaign.csv, campaign.json (the finished runs), no figures", outcome.runs, timing.wall_s, plan.out.display());
+            } else {
+                println!("{} runs in {:.1} s on {} thread(s); wrote {}/campaign.csv, campaign.json, figures", outcome.runs, timing.wall_s, timing.threads, plan.out.display());
+            }
+            // a signal during the figures still ends with its code, every output written
+            match runtime::signals::stop_requested() {
+                true => ExitCode::from(runtime::signals::exit_code()),
+                false => ExitCode::SUCCESS,
+            }
         }
         Err(e) => {
             eprintln!("controller campaign: {e}");

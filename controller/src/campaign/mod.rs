@@ -51,6 +51,9 @@ pub enum CampaignError {
     Figure(#[from] report::PlotError),
     #[error("law: {0}")]
     Law(#[from] crate::offline::LawError),
+    /// A run ended early on SIGINT/SIGTERM/SIGHUP ([`runtime::signals`]).
+    #[error("stopped by a signal")]
+    Stopped,
 }
 
 impl CampaignError {
@@ -61,6 +64,7 @@ impl CampaignError {
     pub fn exit_code(&self) -> u8 {
         match self {
             CampaignError::BadInput { .. } | CampaignError::OutDir(_) => 2,
+            CampaignError::Stopped => runtime::signals::exit_code(),
             _ => 1,
         }
     }
@@ -120,6 +124,9 @@ pub fn case_config(config: &Config, case: &Case) -> Config {
 
 /// One run: its row and its records.
 pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>), CampaignError> {
+    if runtime::signals::stop_requested() {
+        return Err(CampaignError::Stopped); // before the law's initial solve
+    }
     let config = case_config(&plan.config, case);
     let plant = config.simulation.cases[0];
     let mut law = plan.law.make(&config, None).map_err(CampaignError::Law)?;
@@ -127,8 +134,15 @@ pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>),
         law = Box::new(channel::Channel::new(law, plan.noise_sigma, sample::noise_rng(plan.seed, case.run), case.input_delay_periods));
     }
     let mut monitor = AssuranceMonitor::new(&config);
-    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, |_| Ok(()), |_, _| {}, None)
-        .map_err(|e| CampaignError::Io { path: plan.out.clone(), source: e })?;
+    // a stop ends a run at its next step (a clarabel run is seconds long)
+    let stop_check = |_: &StepRecord| match runtime::signals::stop_requested() {
+        true => Err(std::io::Error::from(std::io::ErrorKind::Interrupted)),
+        false => Ok(()),
+    };
+    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, stop_check, |_, _| {}, None).map_err(|e| match e.kind() {
+        std::io::ErrorKind::Interrupted => CampaignError::Stopped,
+        _ => CampaignError::Io { path: plan.out.clone(), source: e },
+    })?;
     let labels = RunLabels {
         law: plan.law.law.name(),
         formulation: plan.law.formulation.name(),
@@ -175,7 +189,20 @@ struct CampaignJson<'a> {
     design_polytope: serde_json::Value,
     worst_cases: Vec<&'a RunResult>,
     timing: Timing,
-    files: [&'static str; 8],
+    /// The files this run wrote (a stopped run: the tables and this file, no figures).
+    files: &'static [&'static str],
+    /// The signal that stopped the campaign early (absent when it ran every case).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    stopped_by_signal: Option<i32>,
+}
+
+/// How a campaign ended: every case run, or stopped early by a signal with the finished runs
+/// in the tables and `campaign.json`.
+pub struct CampaignEnd {
+    pub outcome: Outcome,
+    pub timing: Timing,
+    /// The signal that stopped it early.
+    pub stopped_by_signal: Option<i32>,
 }
 
 struct Rows {
@@ -212,7 +239,7 @@ impl Rows {
 
 /// Runs the campaign and writes `campaign.csv`, `solver_times.csv`, `campaign.json`, the
 /// worst runs' trajectories and the figures to `plan.out`.
-pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
+pub fn run_campaign(plan: &Plan) -> Result<CampaignEnd, CampaignError> {
     let out = runtime::files::OutDir::claim("--out", &plan.out, runtime::files::Role::Campaign).map_err(CampaignError::OutDir)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(plan.threads)
@@ -228,23 +255,43 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
     let (mut lost, mut raised) = (0, 0);
     // chunks keep rows in run order on disk while every thread stays busy
     let chunk = (plan.threads * 16).max(32);
+    let mut stopped = false;
     for part in cases.chunks(chunk) {
-        let done: Vec<RunResult> = pool.install(|| {
+        if runtime::signals::stop_requested() {
+            stopped = true;
+            break;
+        }
+        let ran: Vec<Result<RunResult, CampaignError>> = pool.install(|| {
             part.par_iter()
                 .map(|case| {
                     let r = run_one(plan, case).map(|(r, _)| r);
                     meter.inc();
                     r
                 })
-                .collect::<Result<Vec<_>, _>>()
-        })?;
+                .collect()
+        });
+        let mut done = Vec::with_capacity(ran.len());
+        for r in ran {
+            match r {
+                Ok(r) => done.push(r),
+                Err(CampaignError::Stopped) => stopped = true,
+                Err(e) => return Err(e),
+            }
+        }
         rows.append(&done)?;
         lost += done.iter().filter(|r| !r.settled).count();
         raised += done.iter().filter(|r| r.outside_design_events > 0).count();
         results.extend(done);
         meter.set(results.len() as u64, || format!("not settled {lost}, outside_design raised {raised}"));
+        if stopped {
+            break;
+        }
     }
-    meter.finish(&format!("not settled {lost}, outside_design raised {raised}"));
+    let stopped_by_signal = stopped.then(runtime::signals::stop_signal);
+    meter.finish(&match stopped_by_signal {
+        Some(sig) => format!("stopped by signal {sig}; not settled {lost}, outside_design raised {raised}"),
+        None => format!("not settled {lost}, outside_design raised {raised}"),
+    });
     let wall_s = start.elapsed().as_secs_f64();
     let outcome = aggregate::outcome(&results);
     let of = |f: fn(&RunResult) -> f64| Percentiles::of(&results.iter().map(f).collect::<Vec<_>>());
@@ -256,13 +303,15 @@ pub fn run_campaign(plan: &Plan) -> Result<(Outcome, Timing), CampaignError> {
         solve_ms_p99_of_runs: of(|r| r.solve_ms.p99),
     };
     let worst = aggregate::worst_runs(&results, 10);
-    let drawn = figures::write_worst(plan, &out, &worst[..worst.len().min(WORST_DRAWN)])?;
-    figures::draw(plan, &out, &results, &drawn)?;
-    write_json(plan, &out, &outcome, worst, timing.clone())?;
-    Ok((outcome, timing))
+    if stopped_by_signal.is_none() {
+        let drawn = figures::write_worst(plan, &out, &worst[..worst.len().min(WORST_DRAWN)])?;
+        figures::draw(plan, &out, &results, &drawn)?;
+    }
+    write_json(plan, &out, &outcome, worst, timing.clone(), stopped_by_signal)?;
+    Ok(CampaignEnd { outcome, timing, stopped_by_signal })
 }
 
-fn write_json(plan: &Plan, out: &runtime::files::OutDir, outcome: &Outcome, worst: Vec<&RunResult>, timing: Timing) -> Result<(), CampaignError> {
+fn write_json(plan: &Plan, out: &runtime::files::OutDir, outcome: &Outcome, worst: Vec<&RunResult>, timing: Timing, stopped_by_signal: Option<i32>) -> Result<(), CampaignError> {
     let u = &plan.config.uncertainty;
     let p = plan.polytope();
     let json = CampaignJson {
@@ -284,7 +333,8 @@ fn write_json(plan: &Plan, out: &runtime::files::OutDir, outcome: &Outcome, wors
         }),
         worst_cases: worst,
         timing,
-        files: figures::FILES,
+        files: if stopped_by_signal.is_some() { &figures::FILES[..3] } else { &figures::FILES },
+        stopped_by_signal,
     };
     let path = out.join("campaign.json");
     let text = serde_json::to_string_pretty(&json).map_err(|e| CampaignError::Io { path: path.clone(), source: e.into() })?;
