@@ -135,11 +135,7 @@ pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>),
     }
     let mut monitor = AssuranceMonitor::new(&config);
     // a stop ends a run at its next step (a clarabel run is seconds long)
-    let stop_check = |_: &StepRecord| match runtime::signals::stop_requested() {
-        true => Err(std::io::Error::from(std::io::ErrorKind::Interrupted)),
-        false => Ok(()),
-    };
-    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, stop_check, |_, _| {}, None).map_err(|e| match e.kind() {
+    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, |_| crate::offline::unless_stopped(), |_, _| {}, None).map_err(|e| match e.kind() {
         std::io::ErrorKind::Interrupted => CampaignError::Stopped,
         _ => CampaignError::Io { path: plan.out.clone(), source: e },
     })?;
