@@ -458,6 +458,8 @@ fn replay(args: ReplayArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    // a stop ends the replay at its next state (ReplayError::Stopped)
+    runtime::signals::install();
     let opts = controller::replay::ReplayOptions { file: args.file.clone(), law, seed: !args.no_seed, solve_budget, tolerance: args.tolerance };
     let report = match controller::replay::replay(&config, &opts) {
         Ok(r) => r,

@@ -245,6 +245,19 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
         assert!(t0.elapsed() < std::time::Duration::from_secs(1), "refused after {:?}", t0.elapsed());
     }
     assert_eq!((std::fs::read(&file).unwrap(), std::fs::read(config).unwrap()), before, "the recording and the configuration are untouched");
+    // a signal ends a replay at its next state (a clarabel replay of a long recording runs for
+    // minutes): exit 128 + n, no report, the earlier one left as it was
+    let earlier = std::fs::read(dir.join("same.json")).unwrap();
+    let mut c = command("controller");
+    c.arg("replay").arg(&file).args(["--config", config, "--solver", "clarabel", "--out"]).arg(dir.join("same.json"));
+    let mut p = Proc::spawn("controller replay", c);
+    p.wait_for_signal_handler(libc::SIGTERM, std::time::Duration::from_secs(30));
+    let t0 = std::time::Instant::now();
+    p.signal(libc::SIGTERM);
+    let o = p.finish();
+    expect_exit("replay stopped", &o, 143, &["stopped by a signal"]);
+    assert!(t0.elapsed() < std::time::Duration::from_secs(1), "replay took {:?} to stop", t0.elapsed());
+    assert_eq!(std::fs::read(dir.join("same.json")).unwrap(), earlier, "the earlier report is left as it was");
 }
 
 /// Ctrl-C to `rehearse --record`: the run ends ABORTED, so the recorder's `--exit-after-final`

@@ -163,6 +163,25 @@ impl Proc {
         }
     }
 
+    /// Waits until the process catches `sig` (its handler is installed: `SigCgt` in
+    /// /proc/PID/status), the point from which a signal is a stop and no longer a kill.
+    pub fn wait_for_signal_handler(&mut self, sig: i32, limit: Duration) {
+        let status = format!("/proc/{}/status", self.pid());
+        let t0 = Instant::now();
+        loop {
+            let caught = std::fs::read_to_string(&status)
+                .ok()
+                .and_then(|t| t.lines().find_map(|l| l.strip_prefix("SigCgt:").and_then(|m| u64::from_str_radix(m.trim(), 16).ok())))
+                .is_some_and(|mask| mask & (1 << (sig - 1)) != 0);
+            if caught {
+                return;
+            }
+            let ended = self.child.as_mut().and_then(|c| c.try_wait().ok().flatten());
+            assert!(ended.is_none() && t0.elapsed() < limit, "{}: no handler for signal {sig} after {:?} ({ended:?})", self.name, t0.elapsed());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
     pub fn pid(&self) -> i32 {
         self.child.as_ref().map_or(0, |c| c.id() as i32)
     }
