@@ -22,8 +22,8 @@
 //! with the network. The bridge therefore opens one more listener (the *doorbell*) on the same
 //! "ready" event service the local process rings, through the endpoint's node, and blocks in
 //! `ppoll` on the doorbell and on an eventfd ([`Waker`]) that the network callbacks write.
-//! Before blocking it drains the doorbell, the eventfd and the endpoint (a zero-timeout wait,
-//! which also collects the endpoint's own notifications), so a sample or a frame arriving at
+//! Before blocking it drains the doorbell, the eventfd and the endpoint (its own notifications,
+//! then a zero-timeout wait: [`LocalLink::take_out`]), so a sample or a frame arriving at
 //! any point after that makes `ppoll` return: no lost wake-ups, no polling interval.
 
 use std::os::fd::RawFd;
@@ -101,6 +101,7 @@ pub trait LocalRole: 'static {
     /// The event service the local process rings after publishing `Out`.
     fn out_ready(names: &ServiceNames) -> &str;
     fn wait_out(ep: &mut Self::Endpoint, timeout: Duration) -> Result<WaitResult<Self::Out>, IpcError>;
+    fn handle_notifications(ep: &mut Self::Endpoint) -> Result<(), IpcError>;
     fn publish_in(ep: &mut Self::Endpoint, v: &Self::In) -> Result<u64, IpcError>;
     fn node(ep: &Self::Endpoint) -> &Node<ipc::Service>;
     fn stats(ep: &Self::Endpoint) -> LinkStats;
@@ -125,6 +126,9 @@ impl LocalRole for PlantSide {
     }
     fn wait_out(ep: &mut ControllerEndpoint, timeout: Duration) -> Result<WaitResult<StateSample>, IpcError> {
         ep.wait_state(timeout)
+    }
+    fn handle_notifications(ep: &mut ControllerEndpoint) -> Result<(), IpcError> {
+        ep.handle_notifications()
     }
     fn publish_in(ep: &mut ControllerEndpoint, v: &TorqueSample) -> Result<u64, IpcError> {
         ep.publish_torque(v)
@@ -151,6 +155,9 @@ impl LocalRole for ControllerSide {
     }
     fn wait_out(ep: &mut PlantEndpoint, timeout: Duration) -> Result<WaitResult<TorqueSample>, IpcError> {
         ep.wait_torque(timeout)
+    }
+    fn handle_notifications(ep: &mut PlantEndpoint) -> Result<(), IpcError> {
+        ep.handle_notifications()
     }
     fn publish_in(ep: &mut PlantEndpoint, v: &StateSample) -> Result<u64, IpcError> {
         ep.publish_state(v)
@@ -272,12 +279,19 @@ impl<R: LocalRole> LocalLink<R> {
         Ok(())
     }
 
-    /// The newest pending local sample, without blocking (a zero-timeout endpoint wait, which
-    /// also handles the endpoint's own notifications and rate-limited liveness scans).
+    /// The newest pending local sample, without blocking (a zero-timeout endpoint wait, with
+    /// rate-limited liveness scans), after the endpoint's own notifications: the local process
+    /// is announced as soon as its node exists, so its ports may come after a sample was
+    /// published to it; its "joined" (its last port) connects it now and re-delivers the
+    /// state's history. A zero-timeout wait alone handles notifications only after a sample,
+    /// and the first state was lost in about 1 of 15 bridged lockstep start-ups.
     pub fn take_out(&mut self) -> Result<Option<R::Out>, IpcError> {
         match &mut self.held {
             None => Ok(None),
-            Some(h) => match R::wait_out(&mut h.ep, Duration::ZERO)? {
+            Some(h) => match {
+                R::handle_notifications(&mut h.ep)?;
+                R::wait_out(&mut h.ep, Duration::ZERO)?
+            } {
                 WaitResult::Received(v) => Ok(Some(v)),
                 _ => Ok(None),
             },

@@ -44,6 +44,14 @@ macro_rules! endpoint_common {
         pub fn end_waits_on_stop(&mut self, on: bool) {
             self.link.stop_wakes = on;
         }
+
+        /// Handles the endpoint's pending notifications without waiting for a sample: a peer
+        /// that joined is connected now (the state's history re-delivered) and rung. For a
+        /// caller that blocks on other descriptors and looks with zero-timeout waits (the
+        /// bridge), which handle notifications only after a sample was taken.
+        pub fn handle_notifications(&mut self) -> Result<(), IpcError> {
+            self.link.drain_events().map(|_| ())
+        }
     };
 }
 
