@@ -847,6 +847,8 @@ fn bench_round_trips_leave_no_segment_and_no_peer() {
     let root = runtime::iox_domain::default_root();
     let mut left: Vec<PathBuf> = testkit::files_under(&root).into_iter().filter(|p| p.to_string_lossy().contains(&tag)).collect();
     left.extend(std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().contains(&tag)));
+    // its scratch recordings, ready files and sockets
+    left.extend(std::fs::read_dir(std::env::temp_dir()).unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().contains(&tag)));
     assert!(left.is_empty(), "the bench left {left:?}");
     let peers: Vec<String> = std::fs::read_dir("/proc")
         .unwrap()

@@ -35,6 +35,16 @@ impl Drop for ChildGuard {
     }
 }
 
+/// A scratch file of the bench (a recording, a ready file, a socket), removed when dropped: on
+/// every way out, a stop or an error in the middle of a measurement too.
+struct ScratchFile(PathBuf);
+
+impl Drop for ScratchFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
 fn stats_row(transport: &'static str, wait: &'static str, bytes: (usize, usize), rec: &LatencyRecorder) -> RoundTrip {
     let s = rec.stats();
     RoundTrip { transport, wait, payload_bytes: bytes, n: s.n, p50: s.p50, p99: s.p99, p999: s.p999, max: s.max, min: s.min, mean: s.mean }
@@ -44,22 +54,23 @@ const STATE_BYTES: usize = std::mem::size_of::<StateSample>();
 const TORQUE_BYTES: usize = std::mem::size_of::<TorqueSample>();
 
 /// Starts `recorder` (next to this executable) on `prefix`, recording to a scratch file, and
-/// waits until it has subscribed. None when the binary is not there.
-fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(ChildGuard, PathBuf)>, BenchError> {
+/// waits until it has subscribed. None when the binary is not there. The recorder drops first
+/// (it ends and finishes its file), then its file is removed.
+fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(ChildGuard, ScratchFile)>, BenchError> {
     let bin = exe.with_file_name("recorder");
     if !bin.is_file() {
         return Ok(None);
     }
-    let file = std::env::temp_dir().join(format!("{prefix}.mcap"));
-    let ready = std::env::temp_dir().join(format!("{prefix}.ready"));
-    let _ = std::fs::remove_file(&file);
-    let _ = std::fs::remove_file(&ready);
+    let file = ScratchFile(std::env::temp_dir().join(format!("{prefix}.mcap")));
+    let ready = ScratchFile(std::env::temp_dir().join(format!("{prefix}.ready")));
+    let _ = std::fs::remove_file(&file.0);
+    let _ = std::fs::remove_file(&ready.0);
     let mut child = ChildGuard(
         Command::new(&bin)
             .args(["--prefix", prefix, "--out"])
-            .arg(&file)
+            .arg(&file.0)
             .arg("--ready-file")
-            .arg(&ready)
+            .arg(&ready.0)
             .args(extra)
             .stdin(Stdio::null())
             .stderr(Stdio::null())
@@ -67,13 +78,12 @@ fn start_recorder(exe: &Path, prefix: &str, extra: &[&str]) -> Result<Option<(Ch
             .map_err(BenchError::io("start recorder"))?,
     );
     let start = Instant::now();
-    while !ready.exists() {
+    while !ready.0.exists() {
         if child.0.try_wait().ok().flatten().is_some() || start.elapsed() > Duration::from_secs(10) {
             return Err(BenchError::Peer("the recorder did not subscribe within 10 s".into()));
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    let _ = std::fs::remove_file(&ready);
     Ok(Some((child, file)))
 }
 
@@ -217,10 +227,7 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
         }
     }
     drop(plant);
-    if let Some((child, file)) = recorder {
-        drop(child); // SIGTERM: the recorder finishes its file
-        let _ = std::fs::remove_file(file);
-    }
+    drop(recorder); // SIGTERM: the recorder finishes its file, which is then removed
     Ok(true)
 }
 
@@ -258,6 +265,7 @@ pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
 pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usize, paced: bool) -> Result<RoundTrip, BenchError> {
     let _ = std::fs::remove_file(path);
     let listener = UnixListener::bind(path).map_err(BenchError::io(format!("bind {}", path.display())))?;
+    let _socket = ScratchFile(path.to_path_buf());
     let _child = ChildGuard(
         Command::new(exe)
             .args(["bench-uds-echo", "--path", path.to_str().unwrap_or_default(), "--wait", wait])
@@ -286,7 +294,6 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
         }
     }
     drop(stream);
-    let _ = std::fs::remove_file(path);
     Ok(stats_row(if paced { "unix 1kHz" } else { "unix-stream" }, wait, (STATE_BYTES, TORQUE_BYTES), &rec))
 }
 
