@@ -196,11 +196,24 @@ pub fn while_sweeping_empty_segments<T>(iox_prefix: &str, min_age: Duration, ope
                 std::thread::park_timeout(SWEEP_EVERY);
             }
         });
-        let out = open();
-        done.store(true, std::sync::atomic::Ordering::Release);
-        sweeper.thread().unpark();
-        out
+        // the sweeper is told to end however `open` ends: a panic in it (iceoryx2 panics on
+        // some descriptor errors) would otherwise leave the scope waiting for it for ever
+        let _ends_sweeper = EndsSweeper { done: &done, sweeper: sweeper.thread() };
+        open()
     })
+}
+
+/// Tells [`while_sweeping_empty_segments`]'s sweeper to end when dropped (also in an unwind).
+struct EndsSweeper<'a> {
+    done: &'a std::sync::atomic::AtomicBool,
+    sweeper: &'a std::thread::Thread,
+}
+
+impl Drop for EndsSweeper<'_> {
+    fn drop(&mut self) {
+        self.done.store(true, std::sync::atomic::Ordering::Release);
+        self.sweeper.unpark();
+    }
 }
 
 /// What the prefix's management segments are (path, kind or size, mode, owner), for a message.
@@ -462,6 +475,17 @@ pub fn remove_hung_service_definitions(config: &Config, min_age: Duration) -> u6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_panic_in_the_swept_open_reaches_the_caller_instead_of_hanging() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let r = std::panic::catch_unwind(|| while_sweeping_empty_segments("lm_sweep_panic_", Duration::from_secs(1), || -> () { panic!("as iceoryx2 does") }));
+            let _ = tx.send(r.is_err());
+        });
+        // generous: the sweeper ends within one SWEEP_EVERY (50 ms) of the panic
+        assert_eq!(rx.recv_timeout(Duration::from_secs(30)), Ok(true), "the panic did not reach the caller");
+    }
 
     #[test]
     fn the_prefix_limit_follows_the_socket_path_limit() {

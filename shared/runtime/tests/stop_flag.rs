@@ -81,12 +81,12 @@ fn a_stop_never_writes_into_a_file_that_took_a_closed_wake_fd_number() {
     // SAFETY: an 8-byte read from our own eventfd into a u64
     assert_eq!(unsafe { libc::read(wake, (&mut count as *mut u64).cast(), 8) }, 8, "the stop did not wake the loop's eventfd");
     assert!(count > 0);
-    // SAFETY: our own descriptor, closed once
-    unsafe { libc::close(wake) };
     let dir = testkit::TempDir::new("wakefd");
     let file = std::fs::File::create(dir.join("summary.json")).unwrap();
-    // the file under the closed eventfd's number, as the next open would get it
-    // SAFETY: dup2 of our own open file onto a number we no longer use
+    // the eventfd closed and the file under its number, as the next open would get it; in one
+    // step (dup2 closes the eventfd), so that no other test's thread can take the number
+    // between (one closed it under iceoryx2's directory stream before)
+    // SAFETY: dup2 of our own open file onto our own descriptor
     assert_eq!(unsafe { libc::dup2(file.as_raw_fd(), wake) }, wake);
     signals::request_stop();
     // SAFETY: closing the duplicate we made
