@@ -169,15 +169,6 @@ pub fn case_name(case: &PlantCase) -> String {
     format!("m{:.3}_i{:.3}", case.mass_scale, case.inertia_scale)
 }
 
-/// For a step sink: `Interrupted` once a stop was requested ([`runtime::signals`]), so the
-/// closed loop ends after the step that was just recorded.
-pub fn unless_stopped() -> std::io::Result<()> {
-    match runtime::signals::stop_requested() {
-        true => Err(std::io::Error::from(std::io::ErrorKind::Interrupted)),
-        false => Ok(()),
-    }
-}
-
 /// Closed loop of one plant case: sample, update, integrate under zero-order hold.
 /// Each record is handed to `sink` as soon as it exists (so a CSV is written as it goes).
 pub fn simulate_case(
@@ -277,7 +268,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
             controller.as_mut(),
             &mut monitor,
             case,
-            |r| write_row(&mut csv, r).and_then(|()| unless_stopped()),
+            |r| write_row(&mut csv, r).and_then(|()| Ok(runtime::signals::unless_stopped()?)),
             |k, _| meter.set(k as u64, || case_label.clone()),
             run.pace,
         );

@@ -87,14 +87,14 @@ pub enum ReplayError {
     Law(#[from] crate::offline::LawError),
     /// SIGINT/SIGTERM/SIGHUP ([`runtime::signals`], installed by the caller): no report.
     #[error("stopped by a signal; no report written")]
-    Stopped,
+    Stopped(#[from] runtime::signals::Stopped),
 }
 
 impl ReplayError {
     /// All are bad input (2) but a law that cannot be built (1) and a stop (128 + n).
     pub fn exit_code(&self) -> u8 {
         match self {
-            ReplayError::Stopped => runtime::signals::exit_code(),
+            ReplayError::Stopped(_) => runtime::signals::exit_code(),
             ReplayError::Read(ReadError::Io(..)) | ReplayError::Law(_) => 1,
             _ => 2,
         }
@@ -163,9 +163,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
     let mut controller_run = None;
     for s in rec.states.iter().map(|s| &s.sample) {
         // a clarabel replay of a long recording runs for minutes: a stop ends it at a state
-        if runtime::signals::stop_requested() {
-            return Err(ReplayError::Stopped);
-        }
+        runtime::signals::unless_stopped()?;
         if s.has(state_flags::FINAL) {
             report.final_states += 1;
             continue;

@@ -56,7 +56,7 @@ pub enum BenchError {
     /// SIGINT/SIGTERM/SIGHUP ([`runtime::signals`]): the bench ends at its next phase or
     /// sample, its peers ended, and writes nothing (an earlier bench.json stays as it was).
     #[error("stopped by a signal; bench.json and bench.txt not written")]
-    Stopped,
+    Stopped(#[from] runtime::signals::Stopped),
 }
 
 impl BenchError {
@@ -67,15 +67,6 @@ impl BenchError {
             _ if runtime::signals::stop_requested() => runtime::signals::exit_code(),
             BenchError::OutDir { .. } => 2,
             _ => 1,
-        }
-    }
-
-    /// Err([`BenchError::Stopped`]) once a stop was requested: checked between phases and
-    /// samples, so a signal ends the bench within about one solve.
-    pub(crate) fn unless_stopped() -> Result<(), BenchError> {
-        match runtime::signals::stop_requested() {
-            true => Err(BenchError::Stopped),
-            false => Ok(()),
         }
     }
 
@@ -539,7 +530,7 @@ fn measure_allocations(
         states[k]
     };
     for (solver, slot) in [(SolverKind::Clarabel, 0), (SolverKind::Ipm, 1)] {
-        BenchError::unless_stopped()?;
+        runtime::signals::unless_stopped()?;
         let mut law = RhcController::new(config, spec, make_solver(solver), None);
         let v = allocs_per_call(5, 40, || {
             if runtime::signals::stop_requested() {
@@ -554,7 +545,7 @@ fn measure_allocations(
             a.online_law_ipm = v;
         }
     }
-    BenchError::unless_stopped()?;
+    runtime::signals::unless_stopped()?;
     if let Ok(table) = controller::table::EllipsoidTable::build_for_config(config, &spec) {
         let mut law = controller::table::TableController::new(config, spec, table, true)?;
         a.offline_law = allocs_per_call(10, 1000, || {
@@ -628,7 +619,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     std::fs::create_dir_all(&opts.out).map_err(|source| BenchError::OutDir { path: opts.out.clone(), source })?;
     // each phase starts here: a stop requested before it ends the bench
     let say = |line: std::fmt::Arguments| -> Result<(), BenchError> {
-        BenchError::unless_stopped()?;
+        runtime::signals::unless_stopped()?;
         if opts.display != report::progress::Display::Quiet {
             eprintln!("bench: {line}");
         }
@@ -744,7 +735,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         }
     }
     // a phase cut short by a stop is no figure
-    BenchError::unless_stopped()?;
+    runtime::signals::unless_stopped()?;
     let report = BenchReport {
         machine: machine(),
         states_from: format!("{} states of a closed-loop run of the paper scenario (nominal plant)", states.len()),

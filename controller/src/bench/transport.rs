@@ -182,7 +182,7 @@ pub(super) enum Attached {
 /// One run of `n` round trips (after a warm-up) into `rec`; false (nothing run) when a
 /// recorder is asked for and its binary is not next to `exe`.
 fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, attached: Attached, paced: bool, rec: &mut LatencyRecorder) -> Result<bool, BenchError> {
-    BenchError::unless_stopped()?;
+    runtime::signals::unless_stopped()?;
     let extra: &[&str] = if attached == Attached::Listening { &["--listen"] } else { &[] };
     let recorder = match attached != Attached::None {
         true => match start_recorder(exe, prefix, extra)? {
@@ -208,7 +208,7 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
     let warmup = 50;
     let start = Instant::now();
     for seq in 0..(n + warmup) as u64 {
-        BenchError::unless_stopped()?;
+        runtime::signals::unless_stopped()?;
         if paced {
             sleep_until_slot(start, seq);
         }
@@ -218,7 +218,7 @@ fn iceoryx_round_trip(exe: &Path, prefix: &str, wait: &'static str, n: usize, at
             match plant.wait_torque(Duration::from_secs(2))? {
                 WaitResult::Received(t) if t.answers_seq == seq => break,
                 WaitResult::Received(_) => continue,
-                WaitResult::Interrupted => BenchError::unless_stopped()?,
+                WaitResult::Interrupted => runtime::signals::unless_stopped()?,
                 _ => return Err(BenchError::Peer(format!("echo peer stopped answering at sample {seq}"))),
             }
         }
@@ -282,7 +282,7 @@ pub(super) fn uds_round_trip(exe: &Path, path: &Path, wait: &'static str, n: usi
     let warmup = 50;
     let start = Instant::now();
     for i in 0..(n + warmup) {
-        BenchError::unless_stopped()?;
+        runtime::signals::unless_stopped()?;
         if paced {
             sleep_until_slot(start, i as u64);
         }

@@ -52,8 +52,8 @@ pub enum CampaignError {
     #[error("law: {0}")]
     Law(#[from] crate::offline::LawError),
     /// A run ended early on SIGINT/SIGTERM/SIGHUP ([`runtime::signals`]).
-    #[error("stopped by a signal")]
-    Stopped,
+    #[error(transparent)]
+    Stopped(#[from] runtime::signals::Stopped),
 }
 
 impl CampaignError {
@@ -64,7 +64,7 @@ impl CampaignError {
     pub fn exit_code(&self) -> u8 {
         match self {
             CampaignError::BadInput { .. } | CampaignError::OutDir(_) => 2,
-            CampaignError::Stopped => runtime::signals::exit_code(),
+            CampaignError::Stopped(_) => runtime::signals::exit_code(),
             _ => 1,
         }
     }
@@ -124,9 +124,7 @@ pub fn case_config(config: &Config, case: &Case) -> Config {
 
 /// One run: its row and its records.
 pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>), CampaignError> {
-    if runtime::signals::stop_requested() {
-        return Err(CampaignError::Stopped); // before the law's initial solve
-    }
+    runtime::signals::unless_stopped()?; // before the law's initial solve
     let config = case_config(&plan.config, case);
     let plant = config.simulation.cases[0];
     let mut law = plan.law.make(&config, None).map_err(CampaignError::Law)?;
@@ -135,8 +133,8 @@ pub fn run_one(plan: &Plan, case: &Case) -> Result<(RunResult, Vec<StepRecord>),
     }
     let mut monitor = AssuranceMonitor::new(&config);
     // a stop ends a run at its next step (a clarabel run is seconds long)
-    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, |_| crate::offline::unless_stopped(), |_, _| {}, None).map_err(|e| match e.kind() {
-        std::io::ErrorKind::Interrupted => CampaignError::Stopped,
+    let records = simulate_monitored(&config, law.as_mut(), &mut monitor, &plant, |_| Ok(runtime::signals::unless_stopped()?), |_, _| {}, None).map_err(|e| match e.kind() {
+        std::io::ErrorKind::Interrupted => CampaignError::Stopped(runtime::signals::Stopped),
         _ => CampaignError::Io { path: plan.out.clone(), source: e },
     })?;
     let labels = RunLabels {
@@ -270,7 +268,7 @@ pub fn run_campaign(plan: &Plan) -> Result<CampaignEnd, CampaignError> {
         for r in ran {
             match r {
                 Ok(r) => done.push(r),
-                Err(CampaignError::Stopped) => stopped = true,
+                Err(CampaignError::Stopped(_)) => stopped = true,
                 Err(e) => return Err(e),
             }
         }

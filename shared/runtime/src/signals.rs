@@ -156,6 +156,27 @@ pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
+/// Long work (an offline run, a campaign, a bench, a replay) ended at its next step because a
+/// stop was requested; each command's error takes it by `From` (exit 128 + n, [`exit_code`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("stopped by a signal")]
+pub struct Stopped;
+
+/// `Err(Stopped)` once a stop was requested: the check long work makes between its steps.
+pub fn unless_stopped() -> Result<(), Stopped> {
+    match stop_requested() {
+        true => Err(Stopped),
+        false => Ok(()),
+    }
+}
+
+/// For a sink whose errors are `io::Error` (a step sink that writes rows): `Interrupted`.
+impl From<Stopped> for std::io::Error {
+    fn from(stopped: Stopped) -> std::io::Error {
+        std::io::Error::new(std::io::ErrorKind::Interrupted, stopped)
+    }
+}
+
 /// The first signal that requested the stop (0 if none).
 pub fn stop_signal() -> i32 {
     SIGNAL.load(Ordering::SeqCst)
