@@ -126,7 +126,7 @@ struct OfflineArgs {
     out: PathBuf,
     #[command(flatten)]
     law: LawArgs,
-    /// With --gain-update async: run this many times faster than real time.
+    /// With --gain-update async: run this many times faster than real time (0.001 to 1000).
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
     /// No live status (otherwise a bar on a terminal, a line every 5 s and per case elsewhere).
@@ -579,8 +579,8 @@ fn offline(args: OfflineArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if !(args.time_scale.is_finite() && args.time_scale > 0.0 && args.time_scale <= 1000.0) {
-        eprintln!("controller offline: --time-scale: {} must be in (0, 1000]", args.time_scale);
+    if let Err(e) = runtime::cli::check_time_scale("--time-scale", args.time_scale) {
+        eprintln!("controller offline: {e}");
         return ExitCode::from(2);
     }
     let pace = (args.law.gain_update == GainUpdate::Async)

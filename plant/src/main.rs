@@ -63,7 +63,7 @@ struct Cli {
     /// lockstep: wait for each answer (deterministic); realtime: wall-clock periods.
     #[arg(long, value_parser = runtime::cli::choice::<Mode>(), default_value_t = Mode::Lockstep)]
     mode: Mode,
-    /// Realtime: run this many times faster than real time (period T / X).
+    /// Realtime: run this many times faster than real time (period T / X; 0.001 to 1000).
     #[arg(long, allow_hyphen_values = true, default_value_t = 1.0)]
     time_scale: f64,
     /// Input applied for a period without a valid torque.
@@ -200,7 +200,7 @@ fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Resu
 fn resolve(cli: &Cli) -> Result<Config, Fail> {
     check_range("--mass-scale", cli.mass_scale, 0.0, 100.0)?;
     check_range("--inertia-scale", cli.inertia_scale, 0.0, 100.0)?;
-    check_range("--time-scale", cli.time_scale, 0.0, 1000.0)?;
+    runtime::cli::check_time_scale("--time-scale", cli.time_scale).map_err(|e| Fail::BadInput(e.to_string()))?;
     check_range("--controller-timeout-s", cli.controller_timeout_s, 0.0, 86_400.0)?;
     if cli.spin_us > 1_000_000 {
         bad(format!("--spin-us: {} must be <= 1000000", cli.spin_us))?;

@@ -26,7 +26,8 @@ impl Schedule {
     /// Start of period k (monotonic ns).
     #[inline]
     pub fn start(&self, k: u64) -> u64 {
-        self.t0_ns + (k as f64 * self.period_ns).round() as u64
+        // saturating: a start beyond u64 nanoseconds is "never", not a wrapped time in the past
+        self.t0_ns.saturating_add((k as f64 * self.period_ns).round() as u64)
     }
 
     /// Deadline for the answer to sample k: the start of period k+1 minus `margin_ns` (time kept
@@ -138,6 +139,17 @@ mod tests {
         assert_eq!(s.after_wake(4, 49 * ms), (4, 0));
         assert_eq!(s.after_wake(4, 50 * ms), (5, 1)); // period 5 began: 4 is lost
         assert_eq!(s.after_wake(4, 72 * ms), (7, 3));
+    }
+
+    #[test]
+    fn starts_beyond_u64_nanoseconds_saturate_and_period_at_ends() {
+        // a period of 1e13 s of wall clock: start(2) is past u64 nanoseconds; wrapped, it would
+        // lie in the past and period_at would count up for ever
+        let s = Schedule::new(1_000, 10.0, 1e-12);
+        assert_eq!(s.start(2), u64::MAX);
+        assert!(s.start(1) > s.start(0) && s.start(2) >= s.start(1));
+        assert_eq!(s.period_at(2_000), 0);
+        assert_eq!(s.deadline(5, 1_000_000), u64::MAX, "never before its own (saturated) start");
     }
 
     #[test]

@@ -35,7 +35,7 @@ pub(crate) struct Cli {
     /// others.
     #[arg(long, value_parser = choice::<Mode>())]
     pub(crate) mode: Option<Mode>,
-    /// Realtime: run this many times faster than real time.
+    /// Realtime: run this many times faster than real time (0.001 to 1000).
     #[arg(long, allow_hyphen_values = true, default_value_t = 1.0)]
     pub(crate) time_scale: f64,
     /// The configuration both processes get (resolved here, written once, passed to both).
@@ -193,7 +193,7 @@ pub(crate) fn not_utf8(option: &str, path: &std::path::Path) -> Option<String> {
 
 /// The configuration as the children will resolve it (checked here first for a clean exit 2).
 pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
-    range("--time-scale", cli.time_scale, 0.0, 1000.0)?;
+    runtime::cli::check_time_scale("--time-scale", cli.time_scale).map_err(|e| bad(e.to_string()))?;
     range("--mass-scale", cli.mass_scale, 0.0, 100.0)?;
     range("--inertia-scale", cli.inertia_scale, 0.0, 100.0)?;
     range("--peer-timeout-s", cli.peer_timeout_s, 0.0, 86_400.0)?;
@@ -271,7 +271,36 @@ pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     if cli.two_host_insecure && cli.two_host.is_none() {
         return Err(bad("--two-host-insecure: needs --two-host (there is no link on one host)"));
     }
+    check_derived(cli, &config)?;
     Ok(config)
+}
+
+/// The controller's limit on the timeouts rehearse derives for it (`controller run`
+/// accepts `--state-timeout-s` and `--solve-budget-ms` up to 1e6 s).
+const CONTROLLER_TIMEOUT_MAX_S: f64 = 1e6;
+
+/// What rehearse derives from the time scale and the configuration and forwards must be what
+/// the processes accept: refused here, naming what it came from, before anything starts.
+fn check_derived(cli: &Cli, config: &Config) -> Result<(), Fail> {
+    let realtime = cli.realtime();
+    let derived = crate::scenario::Derived::new(config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
+    if cli.state_timeout_s.is_none() && derived.state_timeout_s > CONTROLLER_TIMEOUT_MAX_S {
+        return Err(bad(format!(
+            "--time-scale: {} gives the controller a state timeout of {:.0} s (2 x safety.watchdog_periods x simulation.period_s / time scale), above the {CONTROLLER_TIMEOUT_MAX_S:.0} s it accepts; give a larger --time-scale or --state-timeout-s",
+            cli.time_scale, derived.state_timeout_s
+        )));
+    }
+    let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
+    if let (None, Some(ms)) = (cli.solve_budget_ms, crate::default_budget_ms(config, realtime, gain_update, cli.time_scale)) {
+        if ms / 1e3 > CONTROLLER_TIMEOUT_MAX_S {
+            return Err(bad(format!(
+                "--time-scale: {} gives the controller a solve budget of {:.0} s (from the wall-clock period), above the {CONTROLLER_TIMEOUT_MAX_S:.0} s it accepts; give a larger --time-scale or --solve-budget-ms",
+                cli.time_scale,
+                ms / 1e3
+            )));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

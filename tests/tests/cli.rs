@@ -167,6 +167,17 @@ fn rehearse_refuses_what_it_would_forward_before_it_starts_a_process() {
             assert!(!out.join(role).exists(), "rehearse {args:?} started the {role}");
         }
     }
+    // a timeout it derives for the controller beyond what the controller accepts (2 W T / time
+    // scale = 2 x 1000 x 1 s / 0.001 = 2e6 s against 1e6 s): refused naming where it came from
+    let slow = dir.join("slow.toml");
+    std::fs::write(&slow, "[simulation]\nperiod_s = 1.0\n[safety]\nwatchdog_periods = 1000\n").unwrap();
+    let mut c = command("rehearse");
+    c.args(["--mode", "realtime", "--time-scale", "0.001", "--prefix", &unique_prefix("cli"), "--out"]).arg(&out).arg("--config").arg(&slow);
+    let t0 = Instant::now();
+    let o = c.output().unwrap();
+    expect_exit("rehearse --time-scale 0.001 (slow configuration)", &o, 2, &["--time-scale", "state timeout", "--state-timeout-s"]);
+    assert!(t0.elapsed() < Duration::from_secs(1), "took {:?} to refuse", t0.elapsed());
+    assert_eq!(snapshot(&out), before, "a refused derived timeout touched --out");
     // a path that is not UTF-8 cannot be passed on to the processes as text
     use std::os::unix::ffi::OsStrExt;
     let odd = dir.join(std::ffi::OsStr::from_bytes(b"\xfe.mcap"));

@@ -385,8 +385,12 @@ fn ctrl_c_stops_both_processes_with_their_outputs_written() {
 
 #[test]
 fn bad_input_exits_2_naming_the_field() {
-    let cases: [(&str, &[&str], &str); 7] = [
+    let cases: [(&str, &[&str], &str); 10] = [
         ("rehearse", &["--time-scale", "0"], "--time-scale"),
+        // below 1e-3 a period's schedule and the timeouts derived from it leave their ranges
+        ("rehearse", &["--mode", "realtime", "--time-scale", "1e-7"], "--time-scale"),
+        ("plant", &["--mode", "realtime", "--time-scale", "5e-12"], "--time-scale"),
+        ("controller", &["offline", "--gain-update", "async", "--time-scale", "1e-300"], "--time-scale"),
         ("rehearse", &["--duration", "-1"], "--duration"),
         ("rehearse", &["--prefix", "a/b"], "prefix"),
         ("plant", &["--mass-scale", "-1"], "--mass-scale"),

@@ -35,6 +35,21 @@ pub fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> 
     }
 }
 
+/// The time scales a realtime run accepts (`--time-scale` of `plant`, `rehearse` and
+/// `controller offline`): at most 1000 wall-clock periods per plant period, so a period's
+/// schedule and every timeout derived from it stay far inside their integer and timeout ranges.
+pub const TIME_SCALE_MIN: f64 = 1e-3;
+pub const TIME_SCALE_MAX: f64 = 1000.0;
+
+/// `option`'s time scale must be finite and in [[`TIME_SCALE_MIN`], [`TIME_SCALE_MAX`]].
+pub fn check_time_scale(option: &'static str, v: f64) -> Result<(), BadOption> {
+    if v.is_finite() && (TIME_SCALE_MIN..=TIME_SCALE_MAX).contains(&v) {
+        Ok(())
+    } else {
+        Err(BadOption { option, message: format!("{v:?} must be in [{TIME_SCALE_MIN}, {TIME_SCALE_MAX}] (plant time per wall-clock time)") })
+    }
+}
+
 /// This process's command line parsed as `C`, exiting as clap does on bad usage (exit 2;
 /// `--help` and `--version` exit 0). clap's own message for a text option given bytes that
 /// are not UTF-8 names no option; this one names it.
