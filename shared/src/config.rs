@@ -417,6 +417,12 @@ impl Default for SafetyConfig {
 impl Config {
     /// Parses and validates TOML text.
     pub fn from_toml(text: &str) -> Result<Config, ConfigError> {
+        // serde takes a struct from a sequence by position (robot = [1, 2] would set the mass
+        // to 1 and the inertia to 2): every section must be written as a table
+        if let Ok(given) = text.parse::<toml::Table>() {
+            let shape = toml::Table::try_from(Config::default()).expect("the default configuration serialises to a table");
+            check_tables(&given, &shape, "")?;
+        }
         let config: Config = toml::from_str(text).map_err(|e| {
             let field = e.span().map(|s| locate_key(text, s.start)).unwrap_or_else(|| "config".into());
             ConfigError::new(field, e.message().trim().to_string())
@@ -724,6 +730,39 @@ fn pd_eig(field: &str, min_eig: f64) -> Result<(), ConfigError> {
 }
 
 /// Best-effort dotted key path at a byte offset of TOML text, for error messages.
+/// Every key of `given` that is a table in `shape` (the default configuration) must be a table
+/// too, and the items of an array of tables (`[[simulation.cases]]`) tables.
+fn check_tables(given: &toml::Table, shape: &toml::Table, path: &str) -> Result<(), ConfigError> {
+    for (key, value) in given {
+        let field = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
+        match (shape.get(key), value) {
+            (Some(toml::Value::Table(inner)), toml::Value::Table(v)) => check_tables(v, inner, &field)?,
+            (Some(toml::Value::Table(_)), other) => {
+                return Err(ConfigError::new(field, format!("must be a table ([{key}] or {key} = {{ ... }}), not {} {other}", a_type(other))));
+            }
+            (Some(toml::Value::Array(items)), toml::Value::Array(v)) if items.first().is_some_and(toml::Value::is_table) => {
+                for (i, item) in v.iter().enumerate() {
+                    match item {
+                        toml::Value::Table(t) => check_tables(t, items[0].as_table().expect("checked above"), &format!("{field}[{i}]"))?,
+                        other => return Err(ConfigError::new(format!("{field}[{i}]"), format!("must be a table ([[{field}]] or {{ ... }}), not {} {other}", a_type(other)))),
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+fn a_type(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::Array(_) => "the array",
+        toml::Value::String(_) => "the string",
+        toml::Value::Table(_) => "the table",
+        _ => "the value",
+    }
+}
+
 fn locate_key(text: &str, offset: usize) -> String {
     let mut table = String::new();
     let mut key = String::new();
@@ -798,6 +837,26 @@ mod tests {
 
     fn err(text: &str) -> ConfigError {
         Config::from_toml(text).unwrap_err()
+    }
+
+    #[test]
+    fn a_section_given_as_an_array_is_refused_not_read_by_position() {
+        for (text, field) in [
+            ("robot = [1, 2]", "robot"),
+            ("limits = [4.0]", "limits"),
+            ("uncertainty = [[1, 1.5], [1, 1.5]]", "uncertainty"),
+            ("robot = 80.0", "robot"),
+            ("[simulation]\ncases = [[2.0, 2.0]]", "simulation.cases[0]"),
+            ("[simulation]\ncases = [{ mass_scale = 1.0, inertia_scale = 1.0 }, [2.0, 2.0]]", "simulation.cases[1]"),
+        ] {
+            let e = err(text);
+            assert_eq!(e.field, field, "{text}: {e}");
+            assert!(e.message.contains("must be a table"), "{text}: {e}");
+        }
+        // tables, inline or not, and arrays of tables stay as they were
+        let c = Config::from_toml("robot = { mass_kg = 90.0 }\n[[simulation.cases]]\nmass_scale = 1.25\ninertia_scale = 1.0\n").unwrap();
+        assert_eq!(c.robot.mass_kg, 90.0);
+        assert_eq!(c.simulation.cases.len(), 1);
     }
 
     #[test]
