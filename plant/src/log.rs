@@ -120,8 +120,26 @@ pub fn fault_name(f: FaultKind) -> &'static str {
     }
 }
 
-/// A logged period: sequence number, the state at its start, the input applied over it.
-pub type LoggedPeriod = (u64, [f64; 5], [f64; 2]);
+/// A logged period: sequence number, plant time, the state at its start, the input applied
+/// over it.
+pub type LoggedPeriod = (u64, f64, [f64; 5], [f64; 2]);
+
+/// Whether a logged period can be resumed by a run of `steps` periods of `period_s` under
+/// `safety`: its period inside the run, its time that period's, its state inside the envelope
+/// (a resumed plant outside it would sit in the safe state). `Err` says which is not.
+pub fn check_resumable(p: &LoggedPeriod, steps: u64, period_s: f64, safety: &shared::config::SafetyConfig) -> Result<(), String> {
+    let (seq, t, z, _) = *p;
+    if seq >= steps {
+        return Err(format!("its last period, seq {seq}, is not one of this run's {steps} periods (a file of another run, or damaged)"));
+    }
+    if t < 0.0 || !shared::checks::time_matches_seq(t, seq, period_s) {
+        return Err(format!("its last period, seq {seq}, has plant time {t} s, not seq x simulation.period_s ({} s): a file of another configuration, or damaged", seq as f64 * period_s));
+    }
+    if !shared::checks::in_envelope(&z, safety) {
+        return Err(format!("its last state {z:?} (seq {seq}) lies outside the safety envelope (safety.max_position_m, max_speed_m_s, max_turn_rate_rad_s); not a state to resume from"));
+    }
+    Ok(())
+}
 
 /// The last integrated period of a `plant.csv` (e.g. of a killed plant).
 /// Rows that are not complete (no trailing newline, wrong arity, unparsable numbers) and the
@@ -142,12 +160,12 @@ pub fn last_period(text: &str) -> Result<Option<LoggedPeriod>, String> {
             continue;
         }
         let num = |i: usize| f[i].parse::<f64>().ok().filter(|v| v.is_finite());
-        let (Ok(seq), Some(x), Some(y), Some(phi), Some(v), Some(w), Some(u1), Some(u2)) =
-            (f[0].parse::<u64>(), num(2), num(3), num(4), num(5), num(6), num(7), num(8))
+        let (Ok(seq), Some(t), Some(x), Some(y), Some(phi), Some(v), Some(w), Some(u1), Some(u2)) =
+            (f[0].parse::<u64>(), num(1), num(2), num(3), num(4), num(5), num(6), num(7), num(8))
         else {
             continue;
         };
-        last = Some((seq, [x, y, phi, v, w], [u1, u2]));
+        last = Some((seq, t, [x, y, phi, v, w], [u1, u2]));
     }
     Ok(last)
 }
@@ -270,9 +288,26 @@ mod tests {
         log.row(&StepRow { seq: 5, z: [9.0; 5], torque: TorqueStatus::Final, ..row }).unwrap();
         let mut text = String::from_utf8(log.into_inner()).unwrap();
         text.push_str("6,0.6,1e0,2e0"); // cut mid-row by a kill
-        assert_eq!(last_period(&text).unwrap(), Some((4, row.z, row.u)));
+        assert_eq!(last_period(&text).unwrap(), Some((4, 0.4, row.z, row.u)));
         assert_eq!(last_period(&(PLANT_CSV_HEADER.to_string() + "\n")).unwrap(), None);
         assert!(last_period("a,b\n").is_err());
+    }
+
+    #[test]
+    fn a_point_to_resume_from_is_inside_the_run_its_period_and_the_envelope() {
+        let safety = shared::config::Config::default().safety;
+        let ok = (9, 0.9, [1.0, 2.0, 0.5, 0.25, -0.125], [3.0, -1.0]);
+        assert_eq!(check_resumable(&ok, 200, 0.1, &safety), Ok(()));
+        let bad = |p: LoggedPeriod, words: &str| {
+            let e = check_resumable(&p, 200, 0.1, &safety).unwrap_err();
+            assert!(e.contains(words), "{p:?}: {e}");
+        };
+        bad((u64::MAX, 0.9, ok.2, ok.3), "not one of this run's 200 periods");
+        bad((200, 20.0, ok.2, ok.3), "not one of this run's 200 periods");
+        bad((9, 55.5, ok.2, ok.3), "plant time 55.5");
+        bad((9, -0.0001 - 0.9, ok.2, ok.3), "plant time");
+        bad((9, 0.9, [1e300, 2.0, 0.5, 0.25, -0.125], ok.3), "outside the safety envelope");
+        bad((9, 0.9, [1.0, 2.0, 0.5, 1000.0, -0.125], ok.3), "outside the safety envelope");
     }
 
     #[test]

@@ -19,7 +19,7 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use plant::log::{last_period, Checkpoint, CsvLog, RowSink, StepRow, PLANT_CSV_HEADER};
+use plant::log::{check_resumable, last_period, Checkpoint, CsvLog, RowSink, StepRow, PLANT_CSV_HEADER};
 use plant::model::Plant;
 use plant::run::{default_lockstep_timeout, run, End, LoopOptions, Mode, WatchdogOptions};
 use plant::summary::{summary_json, write_histograms, write_summary, Labels, PlantSummary};
@@ -138,12 +138,17 @@ impl RowSink for Recorder<'_> {
 /// Where a resumed plant starts: first seq, state, the input it holds.
 type ResumePoint = (u64, State, Input);
 
-/// `--resume-from`: the point after the file's last logged period.
-fn resume_point(path: &Path, plant: &Plant) -> Result<Option<ResumePoint>, Fail> {
+/// `--resume-from`: the point after the file's last logged period, if that period is one of
+/// this run's (`config`) with its time and a state inside the envelope.
+fn resume_point(path: &Path, plant: &Plant, config: &Config) -> Result<Option<ResumePoint>, Fail> {
     // only the header and the end: the file of a long run may be gigabytes
     let (head, tail) = read_head_and_tail("--resume-from", path, RESUME_TAIL_BYTES).map_err(|e| Fail::BadInput(e.to_string()))?;
-    let last = last_period(&(head + &tail)).map_err(|e| Fail::BadInput(format!("--resume-from {}: {e}", path.display())))?;
-    Ok(last.map(|(seq, z, u)| {
+    let refused = |e: String| Fail::BadInput(format!("--resume-from {}: {e}", path.display()));
+    let last = last_period(&(head + &tail)).map_err(refused)?;
+    if let Some(p) = &last {
+        check_resumable(p, config.simulation.steps() as u64, config.simulation.period_s, &config.safety).map_err(refused)?;
+    }
+    Ok(last.map(|(seq, _, z, u)| {
         let (z, u) = (State::from_column_slice(&z), Input::new(u[0], u[1]));
         let next = integrate_zoh(&plant.gains(), &z, &u, plant.period_s(), plant.substeps());
         (seq + 1, next, u)
@@ -277,7 +282,7 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     let steps = config.simulation.steps() as u64;
     let mut first_seq = 0;
     if let Some(path) = &cli.resume_from {
-        match resume_point(path, &plant)? {
+        match resume_point(path, &plant, &config)? {
             Some((seq, z, u)) => {
                 plant.set_state(z);
                 plant.write(u);

@@ -705,3 +705,22 @@ fn a_loop_that_fails_mid_run_returns_its_counts_with_the_error() {
     drop(ep);
     assert_eq!(ctl.join().unwrap().len(), 11);
 }
+
+/// The integrator's own defence: a state that overflows in one period ends the loop with
+/// `Diverged` (exit 1 in the binary). No valid input reaches it (a state to resume from must lie
+/// inside the safety envelope), so the state is set here.
+#[test]
+fn a_diverging_integrator_ends_the_loop_with_its_error() {
+    let dom = domain("diverge");
+    let (mut ep, ctl) = start(&dom, |_| Act::Answer);
+    let config = Config::default();
+    let mut plant = Plant::new(&config, 1.0, 1.0, new_run_id());
+    plant.set_state(shared::model::State::from_column_slice(&[1.0, 2.0, 0.0, 1.7e308, 0.0]));
+    let Err(failure) = run(&mut ep, &mut plant, &options(Mode::Lockstep, 40), &mut Vec::new(), &|| false) else {
+        panic!("the loop went on past a state that is not finite");
+    };
+    assert!(matches!(failure.error, plant::run::LoopError::Diverged { seq: 0, .. }), "{:?}", failure.error);
+    assert_eq!(failure.outcome.counters.periods_integrated, 1, "{:?}", failure.outcome.counters);
+    drop(ep);
+    ctl.join().unwrap();
+}

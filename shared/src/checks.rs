@@ -79,7 +79,22 @@ pub const PLANT_TIME_TOLERANCE_PERIODS: f64 = 0.5;
 
 /// Whether `plant_time_s` is within [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
 pub fn plant_time_matches_seq(s: &StateSample, period_s: f64) -> bool {
-    (s.plant_time_s - plant_time_of(s.seq, period_s)).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
+    time_matches_seq(s.plant_time_s, s.seq, period_s)
+}
+
+/// Whether plant time `t` is within [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
+pub fn time_matches_seq(t: f64, seq: u64, period_s: f64) -> bool {
+    (t - plant_time_of(seq, period_s)).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
+}
+
+/// Whether the state `z` lies inside the configured envelope (positions, speeds) and
+/// [`MAX_HEADING_RAD`]; false for a value that is not finite.
+pub fn in_envelope(z: &[f64; 5], safety: &SafetyConfig) -> bool {
+    z[0].abs() <= safety.max_position_m
+        && z[1].abs() <= safety.max_position_m
+        && z[2].abs() <= MAX_HEADING_RAD
+        && z[3].abs() <= safety.max_speed_m_s
+        && z[4].abs() <= safety.max_turn_rate_rad_s
 }
 
 /// Checks a state sample. `period_s` is the sample period T, `last_seq` the last accepted
@@ -94,15 +109,7 @@ pub fn check_state(s: &StateSample, safety: &SafetyConfig, period_s: f64, last_s
     if !s.is_finite() {
         return Err(Rejection::Nan);
     }
-    let z = &s.z;
-    if z[0].abs() > safety.max_position_m
-        || z[1].abs() > safety.max_position_m
-        || z[2].abs() > MAX_HEADING_RAD
-        || z[3].abs() > safety.max_speed_m_s
-        || z[4].abs() > safety.max_turn_rate_rad_s
-        || s.plant_time_s < 0.0
-        || !plant_time_matches_seq(s, period_s)
-    {
+    if !in_envelope(&s.z, safety) || s.plant_time_s < 0.0 || !plant_time_matches_seq(s, period_s) {
         return Err(Rejection::OutOfRange);
     }
     if last_seq.is_some_and(|l| s.seq <= l) {

@@ -663,20 +663,28 @@ fn implausible_values_are_refused_under_their_key_and_a_diverging_plant_exits_1(
             expect_exit(&format!("{bin} with {toml}"), &out, 2, &[key]);
         }
     }
-    // a state that overflows in one period (resumed from a doctored record): exit 1, never 0
+    // a doctored record to resume from: a state that would overflow in one period, a period
+    // beyond the run (u64::MAX wrapped to 0 before), a time that is not its period's; refused
+    // before the plant starts (the integrator's own defence is tested in plant/tests/loop_ipc.rs)
     let header = plant::log::PLANT_CSV_HEADER;
-    // the first 18 columns as the plant writes them, the later ones (names) left empty
-    let mut row: Vec<&str> = "0,0.000000,1e0,2e0,0e0,1.7e308,0e0,4e0,0e0,0,ok,,,16,0,0,,1".split(',').collect();
-    row.resize(header.split(',').count(), "");
-    let rec = write(&dir, "plant.csv", &format!("{header}\n{}\n", row.join(",")));
-    let prefix = unique_prefix("div");
-    // declared before every process and endpoint of the prefix: their leftovers go at its drop
-    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join("dc2"), &[]));
-    let out = run("plant", plant_cmd(&prefix, &dir.join("dp"), &["--resume-from", rec.to_str().unwrap(), "--controller-timeout-s", "120"]));
-    drop(ctl);
-    expect_exit("diverging plant", &out, 1, &["not finite"]);
-    assert_eq!(read_json(&dir.join("dp/summary.json"))["outcome"], "failed");
+    for (i, (seq, t, v, words)) in [
+        ("0", "0.000000", "1.7e308", "outside the safety envelope"),
+        ("18446744073709551615", "0.000000", "0e0", "not one of this run's"),
+        ("9", "55.5", "0e0", "plant time 55.5"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        // the first 18 columns as the plant writes them, the later ones (names) left empty
+        let line = format!("{seq},{t},1e0,2e0,0e0,{v},0e0,4e0,0e0,0,ok,,,16,0,0,,1");
+        let mut row: Vec<&str> = line.split(',').collect();
+        row.resize(header.split(',').count(), "");
+        let rec = write(&dir, &format!("plant{i}.csv"), &format!("{header}\n{}\n", row.join(",")));
+        let t0 = std::time::Instant::now();
+        let out = run("plant", plant_cmd(&unique_prefix("res"), &dir.join(format!("dp{i}")), &["--resume-from", rec.to_str().unwrap()]));
+        expect_exit(&format!("plant --resume-from a row with seq {seq}, t {t}, v {v}"), &out, 2, &["--resume-from", words]);
+        assert!(t0.elapsed() < std::time::Duration::from_secs(1), "took {:?}", t0.elapsed());
+    }
 }
 
 /// An interrupted run is told apart from a completed one on both sides: the plant exits with
