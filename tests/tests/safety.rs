@@ -638,7 +638,7 @@ fn a_prefix_too_long_for_the_socket_paths_is_bad_input() {
 /// (At 202efe5 mass 1e-308 ran to exit 0 with a NaN state, and period_s = 1e308 was refused
 /// as --lockstep-watchdog-s.)
 #[test]
-fn implausible_values_are_refused_under_their_key_and_a_diverging_plant_exits_1() {
+fn implausible_values_and_doctored_rows_to_resume_from_are_refused_naming_the_key() {
     let dir = TempDir::new("implausible");
     let cases = [
         ("[robot]\nmass_kg = 1e-308\n", "robot.mass_kg"),
