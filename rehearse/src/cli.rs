@@ -130,7 +130,7 @@ pub(crate) struct Cli {
     pub(crate) campaign: Option<PathBuf>,
     /// With --campaign: cases run at once, each on its own prefix (1..=8; default the file's
     /// `jobs`, else 1).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", requires = "campaign")]
     pub(crate) campaign_jobs: Option<usize>,
     /// Do not draw the PNG figures.
     #[arg(long)]

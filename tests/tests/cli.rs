@@ -278,3 +278,27 @@ fn standard_output_on_a_full_disk_fails_with_exit_1_and_a_reader_that_left_is_no
         }
     }
 }
+
+/// A negative number for an unsigned option is refused by that option's parser, naming it,
+/// in every binary (clap alone takes "-1" for an unknown flag and names no option); an option
+/// that only applies with another is refused without it.
+#[test]
+fn a_negative_number_for_an_unsigned_option_is_refused_naming_the_option_in_every_binary() {
+    let dir = TempDir::new("negative");
+    let cases: [(&str, &[&str], &str); 5] = [
+        ("plant", &["--spin-us", "-1"], "--spin-us"),
+        ("rehearse", &["--spin-us", "-1"], "--spin-us"),
+        ("controller", &["run", "--spin-us", "-5"], "--spin-us"),
+        ("recorder", &["--flush-ms", "-100"], "--flush-ms"),
+        ("bridge", &["--role", "plant-side", "--lease-ms", "-1"], "--lease-ms"),
+    ];
+    for (bin, args, option) in cases {
+        let out = run(bin, { let mut c = command(bin); c.args(args); c });
+        expect_exit(&format!("{bin} {args:?}"), &out, 2, &[option, "invalid value"]);
+    }
+    let mut c = command("rehearse");
+    c.args(["--campaign-jobs", "4", "--out"]).arg(dir.join("never"));
+    let out = run("rehearse", c);
+    expect_exit("rehearse --campaign-jobs without --campaign", &out, 2, &["--campaign"]);
+    assert!(!dir.join("never").exists());
+}

@@ -55,7 +55,7 @@ pub fn check_time_scale(option: &'static str, v: f64) -> Result<(), BadOption> {
 /// are not UTF-8 names no option; this one names it.
 pub fn parse_command_line<C: Parser>() -> C {
     let args: Vec<OsString> = std::env::args_os().collect();
-    match C::try_parse_from(&args) {
+    match try_parse::<C>(&args) {
         Ok(cli) => cli,
         Err(e) if e.kind() == ErrorKind::InvalidUtf8 => {
             let why = not_utf8_argument::<C>(&args).unwrap_or_else(|| "an argument is not UTF-8".into());
@@ -66,6 +66,18 @@ pub fn parse_command_line<C: Parser>() -> C {
     }
 }
 
+/// `args` parsed as `C`, with a value that looks like a negative number taken as a value in every
+/// (sub)command: `--spin-us -1` is then refused by the option's own parser, naming the option,
+/// instead of as an "unexpected argument '-1'" that names none.
+pub fn try_parse<C: Parser>(args: &[OsString]) -> Result<C, clap::Error> {
+    fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
+        let names: Vec<String> = cmd.get_subcommands().map(|s| s.get_name().to_string()).collect();
+        names.iter().fold(cmd.allow_negative_numbers(true), |cmd, name| cmd.mut_subcommand(name, negative_numbers_are_values))
+    }
+    let mut matches = negative_numbers_are_values(C::command()).try_get_matches_from(args)?;
+    C::from_arg_matches_mut(&mut matches).map_err(|e| e.format(&mut C::command()))
+}
+
 /// Which argument of `args` clap refuses for not being UTF-8, named by its option: the first
 /// non-UTF-8 argument whose parse still fails so with every other one made UTF-8 (path
 /// options take any bytes, so the first such argument need not be the one refused).
@@ -73,7 +85,7 @@ fn not_utf8_argument<C: Parser>(args: &[OsString]) -> Option<String> {
     let lossy = |a: &OsString| OsString::from(a.to_string_lossy().into_owned());
     let culprit = (1..args.len()).filter(|&i| args[i].to_str().is_none()).find(|&i| {
         let others_utf8: Vec<OsString> = args.iter().enumerate().map(|(j, a)| if j == i { a.clone() } else { lossy(a) }).collect();
-        C::try_parse_from(others_utf8).is_err_and(|e| e.kind() == ErrorKind::InvalidUtf8)
+        try_parse::<C>(&others_utf8).is_err_and(|e| e.kind() == ErrorKind::InvalidUtf8)
     })?;
     let text = args[culprit].to_string_lossy();
     let previous = args[culprit - 1].to_str().filter(|p| p.starts_with('-') && culprit > 1);
