@@ -542,6 +542,10 @@ impl Resolve for ConfigArgs {
 impl Resolve for ScenarioArgs {
     fn resolve(&self) -> Result<Config, ConfigError> {
         let mut config = self.config.load()?;
+        // named as the user gave them, not as the case they become
+        for (option, v) in [("--mass-scale", self.mass_scale), ("--inertia-scale", self.inertia_scale)] {
+            v.map_or(Ok(()), |v| shared::config::check_plant_scale(option, v))?;
+        }
         if self.mass_scale.is_some() || self.inertia_scale.is_some() {
             config.simulation.cases = vec![PlantCase {
                 mass_scale: self.mass_scale.unwrap_or(1.0),

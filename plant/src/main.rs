@@ -203,8 +203,9 @@ fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Resu
 }
 
 fn resolve(cli: &Cli) -> Result<Config, Fail> {
-    check_range("--mass-scale", cli.mass_scale, 0.0, 100.0)?;
-    check_range("--inertia-scale", cli.inertia_scale, 0.0, 100.0)?;
+    for (option, v) in [("--mass-scale", cli.mass_scale), ("--inertia-scale", cli.inertia_scale)] {
+        shared::config::check_plant_scale(option, v).map_err(|e| Fail::BadInput(format!("{}: {}", e.field, e.message)))?;
+    }
     runtime::cli::check_time_scale("--time-scale", cli.time_scale).map_err(|e| Fail::BadInput(e.to_string()))?;
     check_range("--controller-timeout-s", cli.controller_timeout_s, 0.0, 86_400.0)?;
     if cli.spin_us > 1_000_000 {

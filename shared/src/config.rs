@@ -14,6 +14,15 @@ use crate::reference::Reference;
 /// Most `[[simulation.cases]]` a configuration may hold.
 pub const MAX_CASES: usize = 1000;
 
+/// The plausible range of a true plant's mass and inertia scales (`simulation.cases`, and the
+/// `--mass-scale` / `--inertia-scale` options of every binary).
+pub const PLANT_SCALE_RANGE: [f64; 2] = [1e-3, 1e3];
+
+/// A true plant's scale given as `field` (a key or an option) must lie in [`PLANT_SCALE_RANGE`].
+pub fn check_plant_scale(field: &str, v: f64) -> Result<(), ConfigError> {
+    within(field, v, PLANT_SCALE_RANGE[0], PLANT_SCALE_RANGE[1])
+}
+
 pub use crate::config_error::ConfigError;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
@@ -528,8 +537,8 @@ impl Config {
             return Err(ConfigError::new("simulation.cases", format!("{} cases, at most {MAX_CASES} are accepted", s.cases.len())));
         }
         for (i, c) in s.cases.iter().enumerate() {
-            within(&format!("simulation.cases[{i}].mass_scale"), c.mass_scale, 1e-3, 1e3)?;
-            within(&format!("simulation.cases[{i}].inertia_scale"), c.inertia_scale, 1e-3, 1e3)?;
+            check_plant_scale(&format!("simulation.cases[{i}].mass_scale"), c.mass_scale)?;
+            check_plant_scale(&format!("simulation.cases[{i}].inertia_scale"), c.inertia_scale)?;
         }
 
         let c = &self.controller;
@@ -659,7 +668,7 @@ fn within(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
-        Err(ConfigError::new(field, format!("{v} is outside the plausible range [{lo:e}, {hi:e}]")))
+        Err(ConfigError::new(field, format!("{v:?} is outside the plausible range [{lo:e}, {hi:e}]")))
     }
 }
 

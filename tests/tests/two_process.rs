@@ -385,7 +385,11 @@ fn ctrl_c_stops_both_processes_with_their_outputs_written() {
 
 #[test]
 fn bad_input_exits_2_naming_the_field() {
-    let cases: [(&str, &[&str], &str); 10] = [
+    let cases: [(&str, &[&str], &str); 13] = [
+        // a true plant's scales: the configuration's plausible range, named as the option
+        ("plant", &["--mass-scale", "1e-320"], "--mass-scale"),
+        ("controller", &["offline", "--mass-scale", "0"], "--mass-scale"),
+        ("rehearse", &["--inertia-scale", "5000"], "--inertia-scale"),
         ("rehearse", &["--time-scale", "0"], "--time-scale"),
         // below 1e-3 a period's schedule and the timeouts derived from it leave their ranges
         ("rehearse", &["--mode", "realtime", "--time-scale", "1e-7"], "--time-scale"),
