@@ -59,6 +59,8 @@ pub enum DomainError {
     RootIo(PathBuf, String),
     #[error("--iceoryx2-root {0}: is a symbolic link or not a directory")]
     RootNotDir(PathBuf),
+    #[error("--iceoryx2-root {root}: its entry {entry} is a {kind}, where iceoryx2 keeps a directory; remove it or use another root")]
+    RootEntryNotDir { root: PathBuf, entry: &'static str, kind: &'static str },
     #[error("--iceoryx2-root {0}: iceoryx2 accepts only a UTF-8 path of letters, digits and . _ - / here")]
     RootChars(PathBuf),
     #[error("--iceoryx2-root {path}: owned by uid {owner}, not by this user (uid {me}): another user could replace the run's files; use a directory of your own")]
@@ -124,8 +126,18 @@ pub fn prepare_root(root: &Path) -> Result<(), DomainError> {
     if meta.mode() & 0o022 != 0 {
         return Err(DomainError::RootWritable { path: root, mode: meta.mode() & 0o7777 });
     }
+    // iceoryx2 fails on these with a long internal dump that names neither
+    for entry in ROOT_ENTRIES {
+        if let Some(m) = std::fs::symlink_metadata(root.join(entry)).ok().filter(|m| !m.file_type().is_dir()) {
+            let kind = if m.file_type().is_file() { "regular file" } else { crate::files::file_kind(&m.file_type()) };
+            return Err(DomainError::RootEntryNotDir { root, entry, kind });
+        }
+    }
     Ok(())
 }
+
+/// The directories iceoryx2 0.10 keeps under its root.
+const ROOT_ENTRIES: [&str; 2] = ["nodes", "services"];
 
 /// The prefix's management segments in `/dev/shm` (one per iceoryx2 version).
 fn management_segments(iox_prefix: &str) -> Vec<(PathBuf, std::fs::Metadata)> {
@@ -519,6 +531,12 @@ mod tests {
         let file = base.join("file");
         std::fs::write(&file, "").unwrap();
         assert!(matches!(prepare_root(&file), Err(DomainError::RootNotDir(_))));
+        // an entry iceoryx2 keeps as a directory, made a file
+        std::fs::write(root.join("services"), "").unwrap();
+        let e = prepare_root(&root).unwrap_err();
+        assert!(matches!(e, DomainError::RootEntryNotDir { entry: "services", .. }), "{e}");
+        std::fs::remove_file(root.join("services")).unwrap();
+        prepare_root(&root).unwrap();
         if euid() == 0 {
             // a directory of another user (root can make one)
             let other = base.join("other");
