@@ -81,8 +81,9 @@ pub enum ReplayError {
     Config { file: PathBuf, key: String, recorded: String, given: String },
     #[error("{0}: the recorded configuration does not parse: {1}")]
     BadConfig(PathBuf, String),
-    #[error("{0}: no closed-loop torque to compare (an empty recording, or one without the controller's answers)")]
-    Nothing(PathBuf),
+    /// The second field: why reading stopped early, if it did (else empty).
+    #[error("{0}: no closed-loop torque to compare (an empty recording, or one without the controller's answers){note}", note = recorder::file::damaged_note(.1))]
+    Nothing(PathBuf, String),
     #[error(transparent)]
     Law(#[from] crate::offline::LawError),
     /// SIGINT/SIGTERM/SIGHUP ([`runtime::signals`], installed by the caller): no report.
@@ -207,7 +208,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
         }
     }
     if report.compared == 0 {
-        return Err(ReplayError::Nothing(opts.file.clone()));
+        return Err(ReplayError::Nothing(opts.file.clone(), report.truncated.clone().unwrap_or_default()));
     }
     Ok(report)
 }

@@ -233,8 +233,10 @@ pub enum ReadError {
     Version { path: PathBuf, what: &'static str, found: String, expected: String },
     #[error("{0}: {1}")]
     Message(PathBuf, crate::format::DecodeError),
-    #[error("{0}: no {METADATA_NAME} metadata record (not written by the labmate recorder?)")]
-    NoMetadata(PathBuf),
+    /// The second field says why reading stopped early, when it did (a damaged chunk before
+    /// the metadata), or is empty.
+    #[error("{0}: no {METADATA_NAME} metadata record (not written by the labmate recorder?){note}", note = damaged_note(.1))]
+    NoMetadata(PathBuf, String),
     #[error("{0}: chunks compressed with {1:?}; this build reads uncompressed recordings (as the recorder writes them)")]
     Compressed(PathBuf, String),
     /// A record the MCAP reader cannot take apart (a length that overruns its record).
@@ -339,9 +341,17 @@ impl Reader<'_> {
     }
 }
 
+/// "; reading stopped at ...: <why>" for an error that a damaged file may explain, else "".
+pub fn damaged_note(truncated: &str) -> String {
+    match truncated {
+        "" => String::new(),
+        why => format!("; reading stopped early at {why}"),
+    }
+}
+
 fn check_versions(path: &Path, metadata: &BTreeMap<String, String>) -> Result<(), ReadError> {
     match metadata.get("format_version").map(String::as_str) {
-        None => return Err(ReadError::NoMetadata(path.into())),
+        None => return Err(ReadError::NoMetadata(path.into(), String::new())),
         Some(v) if v == FORMAT_VERSION.to_string() => {}
         Some(v) => return Err(ReadError::Version { path: path.into(), what: "format_version", found: v.into(), expected: FORMAT_VERSION.to_string() }),
     }
@@ -398,7 +408,7 @@ impl Recording {
         }
         let out = reader.out;
         if out.metadata.is_empty() {
-            return Err(ReadError::NoMetadata(path.into()));
+            return Err(ReadError::NoMetadata(path.into(), out.truncated.unwrap_or_default()));
         }
         Ok(out)
     }
@@ -546,6 +556,12 @@ mod damaged_files {
             assert_eq!((s.sample.seq, s.sample.z[0]), (i as u64, i as f64), "states before the damage, as written");
         }
         assert!(r.truncated.as_deref().is_some_and(|t| t.contains("CRC")), "{:?}", r.truncated);
+        // the first chunk damaged: reading stops before the metadata, and the error says why
+        let mut bytes = recording(&d.join("good2.mcap"), 6);
+        let first = records(&bytes).into_iter().find(|r| r.1 == CHUNK).unwrap();
+        bytes[first.0 + 9 + first.2 - 1] ^= 0x01;
+        let e = read_bytes(&d, "crc-first.mcap", &bytes).unwrap_err();
+        assert!(matches!(e, ReadError::NoMetadata(..)) && e.to_string().contains("CRC"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
     }
 }
