@@ -142,8 +142,9 @@ pub fn check_resumable(p: &LoggedPeriod, steps: u64, period_s: f64, safety: &sha
 }
 
 /// The last integrated period of a `plant.csv` (e.g. of a killed plant).
-/// Rows that are not complete (no trailing newline, wrong arity, unparsable numbers) and the
-/// final sample's row are ignored. `Err` names what is wrong with the file.
+/// Rows that are not complete (no trailing newline, wrong arity) and the final sample's row are
+/// ignored; the last complete row must hold numbers (finite, seq an integer), else the file
+/// is damaged. `Err` names what is wrong with the file.
 pub fn last_period(text: &str) -> Result<Option<LoggedPeriod>, String> {
     let mut lines = text.split_inclusive('\n');
     match lines.next() {
@@ -159,15 +160,17 @@ pub fn last_period(text: &str) -> Result<Option<LoggedPeriod>, String> {
         if f.len() != n || matches!(f[10], "final" | "final_missing") {
             continue;
         }
-        let num = |i: usize| f[i].parse::<f64>().ok().filter(|v| v.is_finite());
-        let (Ok(seq), Some(t), Some(x), Some(y), Some(phi), Some(v), Some(w), Some(u1), Some(u2)) =
-            (f[0].parse::<u64>(), num(1), num(2), num(3), num(4), num(5), num(6), num(7), num(8))
-        else {
-            continue;
-        };
-        last = Some((seq, t, [x, y, phi, v, w], [u1, u2]));
+        last = Some(line);
     }
-    Ok(last)
+    let Some(line) = last else { return Ok(None) };
+    // a complete row the plant wrote holds finite numbers: anything else is damage, not a
+    // row to pass over (the one before it would then be run a second time)
+    let f: Vec<&str> = line.split(',').collect();
+    let num = |i: usize| f[i].parse::<f64>().ok().filter(|v| v.is_finite());
+    match (f[0].parse::<u64>(), num(1), num(2), num(3), num(4), num(5), num(6), num(7), num(8)) {
+        (Ok(seq), Some(t), Some(x), Some(y), Some(phi), Some(v), Some(w), Some(u1), Some(u2)) => Ok(Some((seq, t, [x, y, phi, v, w], [u1, u2]))),
+        _ => Err(format!("its last row holds a value that is not a finite number (seq, t, state or input; damaged): {line:?}")),
+    }
 }
 
 /// Where the loop hands each row as soon as the period is done.
@@ -291,6 +294,15 @@ mod tests {
         assert_eq!(last_period(&text).unwrap(), Some((4, 0.4, row.z, row.u)));
         assert_eq!(last_period(&(PLANT_CSV_HEADER.to_string() + "\n")).unwrap(), None);
         assert!(last_period("a,b\n").is_err());
+        // a complete last row with a number that is not one: damage, not a row to pass over
+        for bad in ["nan", "inf", "x"] {
+            let rows: Vec<&str> = text.lines().collect();
+            let mut row4: Vec<&str> = rows[1].split(',').collect();
+            row4[1] = bad; // the plant time
+            let damaged = format!("{}\n{}\n", rows[0], row4.join(","));
+            let e = last_period(&damaged).unwrap_err();
+            assert!(e.contains("not a finite number"), "{bad}: {e}");
+        }
     }
 
     #[test]
