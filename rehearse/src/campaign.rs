@@ -151,12 +151,14 @@ pub fn load(path: &Path) -> Result<(Vec<CaseSpec>, Option<usize>), CampaignError
         if !names.insert(c.name.clone()) {
             return Err(CampaignError::bad(key("name"), format!("{:?} is used twice", c.name)));
         }
-        for (k, v) in [("mass_scale", c.mass_scale), ("inertia_scale", c.inertia_scale), ("time_scale", c.time_scale)] {
-            if let Some(v) = v {
-                if !(v.is_finite() && v > 0.0 && v <= 1000.0) {
-                    return Err(CampaignError::bad(key(k), format!("{v} must be in (0, 1000]")));
-                }
+        // the ranges the case's rehearse checks, so a case is refused here, before any starts
+        for (k, v) in [("mass_scale", c.mass_scale), ("inertia_scale", c.inertia_scale)] {
+            if let Some(e) = v.and_then(|v| shared::config::check_plant_scale(k, v).err()) {
+                return Err(CampaignError::bad(key(k), e.message));
             }
+        }
+        if let Some(e) = c.time_scale.and_then(|v| runtime::cli::check_time_scale("time_scale", v).err()) {
+            return Err(CampaignError::bad(key("time_scale"), e.message));
         }
         if let Some(d) = c.duration {
             if !(d.is_finite() && d > 0.0 && d <= 1e6) {

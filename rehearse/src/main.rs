@@ -299,6 +299,9 @@ impl<'a> SetUp<'a> {
         };
         let ipc_of = |p: &str| IpcConfig::new(p).and_then(|c| c.with_root_from(None, &config)).map_err(|e| bad(format!("--prefix: {e}")));
         let mut ipcs = vec![ipc_of(&plant_prefix)?];
+        // the root the processes will refuse (a foreign owner, writable by others, an entry
+        // that is no directory): refused here, before anything is started or written
+        runtime::iox_domain::prepare_root(&ipcs[0].root).map_err(|e| bad(e.to_string()))?;
         if ctl_prefix != plant_prefix {
             ipcs.push(ipc_of(&ctl_prefix)?);
         }

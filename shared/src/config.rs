@@ -747,7 +747,7 @@ fn check_tables(given: &toml::Table, shape: &toml::Table, path: &str) -> Result<
         match (shape.get(key), value) {
             (Some(toml::Value::Table(inner)), toml::Value::Table(v)) => check_tables(v, inner, &field)?,
             (Some(toml::Value::Table(_)), other) => {
-                return Err(ConfigError::new(field, format!("must be a table ([{key}] or {key} = {{ ... }}), not {} {other}", a_type(other))));
+                return Err(ConfigError::new(field.clone(), format!("must be a table ([{field}] or {field} = {{ ... }}), not {} {other}", a_type(other))));
             }
             (Some(toml::Value::Array(items)), toml::Value::Array(v)) if items.first().is_some_and(toml::Value::is_table) => {
                 for (i, item) in v.iter().enumerate() {

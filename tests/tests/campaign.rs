@@ -73,7 +73,7 @@ duration = 3
 #[test]
 fn bad_campaign_files_exit_2_naming_the_key() {
     let dir = TempDir::new("rcampaign-bad");
-    let cases: [(&str, &str, &[&str]); 8] = [
+    let cases: [(&str, &str, &[&str]); 10] = [
         ("unknown", "[[case]]\nname = \"a\"\nmass = 1.0\n", &[]),
         ("empty", "jobs = 1\n", &[]),
         ("dup", "[[case]]\nname = \"a\"\n[[case]]\nname = \"a\"\n", &[]),
@@ -82,8 +82,11 @@ fn bad_campaign_files_exit_2_naming_the_key() {
         ("fault", "[[case]]\nname = \"a\"\nfault = \"meteor\"\n", &[]),
         ("jobs", "jobs = 9\n[[case]]\nname = \"a\"\n", &[]),
         ("extra", "[[case]]\nname = \"a\"\n", &["--mass-scale", "2"]),
+        // the ranges each case's rehearse checks: refused here, before any case starts
+        ("small", "[[case]]\nname = \"a\"\ninertia_scale = 0.0005\n", &[]),
+        ("slow", "[[case]]\nname = \"a\"\nmode = \"realtime\"\ntime_scale = 0.0005\n", &[]),
     ];
-    let words = ["unknown field", "no [[case]]", "used twice", "case[0].name", "case[0].mass_scale", "case[0].fault", "jobs", "--mass-scale"];
+    let words = ["unknown field", "no [[case]]", "used twice", "case[0].name", "case[0].mass_scale", "case[0].fault", "jobs", "--mass-scale", "case[0].inertia_scale", "case[0].time_scale"];
     for ((tag, text, extra), word) in cases.iter().zip(words) {
         let file = dir.join(format!("{tag}.toml"));
         std::fs::write(&file, text).unwrap();

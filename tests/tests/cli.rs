@@ -178,6 +178,17 @@ fn rehearse_refuses_what_it_would_forward_before_it_starts_a_process() {
     expect_exit("rehearse --time-scale 0.001 (slow configuration)", &o, 2, &["--time-scale", "state timeout", "--state-timeout-s"]);
     assert!(t0.elapsed() < Duration::from_secs(1), "took {:?} to refuse", t0.elapsed());
     assert_eq!(snapshot(&out), before, "a refused derived timeout touched --out");
+    // an iceoryx2 root the processes would refuse (here an entry that is no directory)
+    let root = dir.join("iox");
+    std::fs::create_dir(&root).unwrap();
+    std::fs::set_permissions(&root, std::os::unix::fs::PermissionsExt::from_mode(0o700)).unwrap();
+    std::fs::write(root.join("services"), "").unwrap();
+    let mut c = command("rehearse");
+    // a short prefix of its own: the scratch root leaves room for 10 bytes only
+    c.args(["--prefix", &format!("r{}", std::process::id() % 100_000), "--out"]).arg(&out).arg("--iceoryx2-root").arg(&root);
+    let o = c.output().unwrap();
+    expect_exit("rehearse --iceoryx2-root <services a file>", &o, 2, &["--iceoryx2-root", "services"]);
+    assert_eq!(snapshot(&out), before, "a refused root touched --out");
     // a path that is not UTF-8 cannot be passed on to the processes as text
     use std::os::unix::ffi::OsStrExt;
     let odd = dir.join(std::ffi::OsStr::from_bytes(b"\xfe.mcap"));

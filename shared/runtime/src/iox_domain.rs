@@ -128,10 +128,16 @@ pub fn prepare_root(root: &Path) -> Result<(), DomainError> {
     }
     // iceoryx2 fails on these with a long internal dump that names neither
     for entry in ROOT_ENTRIES {
-        if let Some(m) = std::fs::symlink_metadata(root.join(entry)).ok().filter(|m| !m.file_type().is_dir()) {
-            let kind = if m.file_type().is_file() { "regular file" } else { crate::files::file_kind(&m.file_type()) };
-            return Err(DomainError::RootEntryNotDir { root, entry, kind });
-        }
+        let path = root.join(entry);
+        // followed: a link to a directory serves iceoryx2 as well
+        let kind = match (std::fs::symlink_metadata(&path), std::fs::metadata(&path)) {
+            (Err(_), _) => continue,
+            (Ok(_), Err(_)) => "broken symbolic link",
+            (Ok(_), Ok(m)) if m.is_dir() => continue,
+            (Ok(_), Ok(m)) if m.file_type().is_file() => "regular file",
+            (Ok(_), Ok(m)) => crate::files::file_kind(&m.file_type()),
+        };
+        return Err(DomainError::RootEntryNotDir { root, entry, kind });
     }
     Ok(())
 }
