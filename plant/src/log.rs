@@ -132,7 +132,7 @@ pub fn check_resumable(p: &LoggedPeriod, steps: u64, period_s: f64, safety: &sha
     if seq >= steps {
         return Err(format!("its last period, seq {seq}, is not one of this run's {steps} periods (a file of another run, or damaged)"));
     }
-    if t < 0.0 || !shared::checks::time_matches_seq(t, seq, period_s) {
+    if !shared::checks::time_matches_seq(t, seq, period_s) {
         return Err(format!("its last period, seq {seq}, has plant time {t} s, not seq x simulation.period_s ({} s): a file of another configuration, or damaged", seq as f64 * period_s));
     }
     if !shared::checks::in_envelope(&z, safety) {

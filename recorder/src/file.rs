@@ -341,7 +341,8 @@ impl Reader<'_> {
     }
 }
 
-/// "; reading stopped at ...: <why>" for an error that a damaged file may explain, else "".
+/// "; reading stopped early at <why>" for an error that a damaged file may explain (`truncated`
+/// is [`Recording::truncated`]'s reason), else "".
 pub fn damaged_note(truncated: &str) -> String {
     match truncated {
         "" => String::new(),

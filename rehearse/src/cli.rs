@@ -178,6 +178,11 @@ pub(crate) struct Cli {
 const MAX_CONTROLLER_FIFO_PRIORITY: u8 = 98;
 
 impl Cli {
+    /// `--gain-update`, or its default: asynchronous in realtime, synchronous in lockstep.
+    pub(crate) fn gain_update(&self) -> GainUpdate {
+        self.gain_update.unwrap_or(if self.realtime() { GainUpdate::Async } else { GainUpdate::Sync })
+    }
+
     pub(crate) fn realtime(&self) -> bool {
         match self.mode {
             Some(m) => m == Mode::Realtime,
@@ -291,8 +296,7 @@ fn check_derived(cli: &Cli, config: &Config) -> Result<(), Fail> {
             cli.time_scale, derived.state_timeout_s
         )));
     }
-    let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
-    if let (None, Some(ms)) = (cli.solve_budget_ms, crate::default_budget_ms(config, realtime, gain_update, cli.time_scale)) {
+    if let (None, Some(ms)) = (cli.solve_budget_ms, crate::default_budget_ms(config, realtime, cli.gain_update(), cli.time_scale)) {
         if ms / 1e3 > CONTROLLER_TIMEOUT_MAX_S {
             return Err(bad(format!(
                 "--time-scale: {} gives the controller a solve budget of {:.0} s (from the wall-clock period), above the {CONTROLLER_TIMEOUT_MAX_S:.0} s it accepts; give a larger --time-scale or --solve-budget-ms",

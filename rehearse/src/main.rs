@@ -328,7 +328,7 @@ impl<'a> SetUp<'a> {
         let realtime = cli.realtime();
         let derived = Derived::new(&config, realtime, cli.time_scale, cli.lockstep_watchdog_s, cli.state_timeout_s);
         let fault_ms = cli.fault_ms.unwrap_or_else(|| cli.fault.map_or(0.0, |f| f.default_ms(derived.wall_period_ms)));
-        let gain_update = cli.gain_update.unwrap_or(if realtime { GainUpdate::Async } else { GainUpdate::Sync });
+        let gain_update = cli.gain_update();
         let budget_ms = cli.solve_budget_ms.or_else(|| default_budget_ms(&config, realtime, gain_update, cli.time_scale));
 
         let (plant_dir, ctl_dir) = (out.join("plant"), out.join("controller"));

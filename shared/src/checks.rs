@@ -77,14 +77,10 @@ pub const MAX_HEADING_RAD: f64 = 1e6;
 /// refused: the controller evaluates the reference at this time.
 pub const PLANT_TIME_TOLERANCE_PERIODS: f64 = 0.5;
 
-/// Whether `plant_time_s` is within [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
-pub fn plant_time_matches_seq(s: &StateSample, period_s: f64) -> bool {
-    time_matches_seq(s.plant_time_s, s.seq, period_s)
-}
-
-/// Whether plant time `t` is within [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
+/// Whether plant time `t` is sample `seq`'s: never negative, and within
+/// [`PLANT_TIME_TOLERANCE_PERIODS`] of `seq * period_s`.
 pub fn time_matches_seq(t: f64, seq: u64, period_s: f64) -> bool {
-    (t - plant_time_of(seq, period_s)).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
+    t >= 0.0 && (t - plant_time_of(seq, period_s)).abs() <= PLANT_TIME_TOLERANCE_PERIODS * period_s
 }
 
 /// Whether the state `z` lies inside the configured envelope (positions, speeds) and
@@ -109,7 +105,7 @@ pub fn check_state(s: &StateSample, safety: &SafetyConfig, period_s: f64, last_s
     if !s.is_finite() {
         return Err(Rejection::Nan);
     }
-    if !in_envelope(&s.z, safety) || s.plant_time_s < 0.0 || !plant_time_matches_seq(s, period_s) {
+    if !in_envelope(&s.z, safety) || !time_matches_seq(s.plant_time_s, s.seq, period_s) {
         return Err(Rejection::OutOfRange);
     }
     if last_seq.is_some_and(|l| s.seq <= l) {
