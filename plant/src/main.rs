@@ -309,6 +309,9 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
         }
         Err(e) => return Err(Fail::Failed(e.to_string())),
     };
+    // a stop that lands between the loop's look at the flag and its wait for a torque ends
+    // that wait at once, not at the controller timeout (the final answer's wait turns it off)
+    ep.end_waits_on_stop(true);
     // (after reading --resume-from: it may name the file this run is about to replace)
     let out = cli.runs.claim(&cli.out, Role::Plant).map_err(|e| Fail::BadInput(e.to_string()))?;
     eprintln!("plant: writing to {}", out.path().display());

@@ -578,6 +578,8 @@ impl<S: RowSink> Loop<'_, S> {
         let sent = self.ep.publish_state(&sample).map_err(|source| LoopError::Ipc { what: format!("publishing the final state {seq}"), source })?;
         self.counters.published += 1;
         let deadline = sent.saturating_add(wait.as_nanos() as u64);
+        // the final answer is awaited after a stop too (up to `wait`)
+        self.ep.end_waits_on_stop(false);
         let answer = await_answer(self.ep, self.plant.run_id(), seq, deadline, self.opts.u_max, &mut self.counters, &|| true, (self.opts.alive, self.opts.alive_every))
             .map_err(|source| LoopError::Ipc { what: "waiting for the final torque".into(), source })?;
         let mut row = StepRow {

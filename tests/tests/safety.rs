@@ -819,6 +819,80 @@ fn a_signal_ends_offline_campaign_and_bench_keeping_whole_rows_and_a_summary_of_
     assert!(!bench.join("bench.txt").exists());
 }
 
+/// Threads of process `pid` other than its main thread.
+fn other_threads(pid: i32) -> Vec<i32> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).unwrap();
+    tasks.flatten().filter_map(|t| t.file_name().to_str()?.parse().ok()).filter(|&t| t != pid).collect()
+}
+
+/// `sig` to thread `tid` of process `pid` only (tgkill): a process-directed signal may be
+/// taken by any thread that does not block it, and then no wait on the main thread sees EINTR.
+fn signal_thread(pid: i32, tid: i32, sig: i32) {
+    // SAFETY: tgkill with plain integer arguments.
+    let rc = unsafe { libc::syscall(libc::SYS_tgkill, pid, tid, sig) };
+    assert_eq!(rc, 0, "tgkill({pid}, {tid}): {}", std::io::Error::last_os_error());
+}
+
+/// A stop ends `controller bench-echo`'s blocking wait at once however it arrives: a SIGTERM
+/// taken by one of its other threads (its main thread waits in ppoll and sees no EINTR), and
+/// the same holds for one that lands after an answer and before the next wait (how the bench
+/// ends its peer): the wait polls the stop eventfd. (Without it the peer ended only at its
+/// wait's 5 s timeout.)
+#[test]
+fn a_stop_taken_by_another_thread_ends_bench_echo_at_once() {
+    let prefix = unique_prefix("bes");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let mut c = command("controller");
+    c.args(["bench-echo", "--prefix", &prefix, "--wait", "block"]);
+    let echo = Proc::spawn("controller bench-echo", c);
+    let mut ep = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+    assert!(ep.wait_for_controller(Duration::from_secs(60)).unwrap(), "the echo peer never appeared");
+    let run = new_run_id();
+    ep.publish_state(&StateSample::new(run, 0, 0.0, [0.0; 5], 0)).unwrap();
+    assert!(wait_answer(&mut ep, run, Some(0)), "the echo peer did not answer");
+    let others = other_threads(echo.pid());
+    assert!(!others.is_empty(), "bench-echo has no thread besides its main one");
+    let t0 = Instant::now();
+    signal_thread(echo.pid(), others[others.len() - 1], libc::SIGTERM);
+    let o = echo.finish();
+    let took = t0.elapsed();
+    assert_eq!(o.status.code(), Some(0), "bench-echo on SIGTERM: {}", stderr(&o));
+    assert!(took < Duration::from_secs(1), "bench-echo took {took:?} to end");
+}
+
+/// The same for the plant waiting for a torque in lockstep (a controller that has not answered
+/// yet, a 60 s lockstep watchdog): a SIGTERM taken by another of its threads ends the run at once,
+/// exit 143, with the final sample's 0.5 s wait for an answer and the summary written.
+#[test]
+fn a_stop_taken_by_another_thread_ends_the_plants_torque_wait_at_once() {
+    let dir = TempDir::new("plantstop");
+    let prefix = unique_prefix("pst");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let cfg = IpcConfig::new(&prefix).unwrap();
+    let mut ctl = runtime::ipc::ControllerEndpoint::new(&cfg).unwrap();
+    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--mode", "lockstep", "--lockstep-watchdog-s", "60"]));
+    // its first state: the plant now waits for the answer, which never comes
+    let first = loop {
+        match ctl.wait_state(Duration::from_secs(60)).unwrap() {
+            runtime::ipc::WaitResult::Received(s) => break s,
+            runtime::ipc::WaitResult::Timeout => panic!("the plant published no state"),
+            other => panic!("waiting for the plant's first state: {other:?}"),
+        }
+    };
+    assert_eq!(first.seq, 0);
+    let others = other_threads(plant.pid());
+    assert!(!others.is_empty(), "the plant has no thread besides its main one");
+    let t0 = Instant::now();
+    signal_thread(plant.pid(), others[others.len() - 1], libc::SIGTERM);
+    let o = plant.finish();
+    let took = t0.elapsed();
+    assert_eq!(o.status.code(), Some(143), "plant on SIGTERM: {}", stderr(&o));
+    assert!(took < Duration::from_secs(3), "the plant took {took:?} to end");
+    let s = read_json(&dir.join("p/summary.json"));
+    assert_eq!(s["outcome"], "interrupted", "{s}");
+    drop(ctl);
+}
+
 /// `controller bench` with its round trips (iceoryx2 bare, with the recorder and with
 /// `--listen`, and a Unix socket) leaves no file of its prefixes, in /dev/shm or under the
 /// iceoryx2 root, and no peer process: each peer ends on SIGTERM and drops its ports and

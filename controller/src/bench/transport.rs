@@ -245,6 +245,9 @@ pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
     // SIGTERM from the bench ends the loop and drops the endpoint (its ports and services)
     runtime::signals::install();
     let mut ctrl = ControllerEndpoint::new(&ipc)?;
+    // the bench sends SIGTERM right after an answer, i.e. often before the next wait has
+    // begun: EINTR alone would miss that one and the peer would end only at the timeout
+    ctrl.end_waits_on_stop(true);
     let run = new_run_id();
     loop {
         match ctrl.wait_state(Duration::from_secs(5)) {
