@@ -5,6 +5,10 @@
 //! after the next period already began is an overrun: the missed periods are skipped (the plant
 //! integrates them under its hold policy without publishing), never bursted.
 
+use std::time::Duration;
+
+use shared::contract::mono_now_ns;
+
 /// Absolute period schedule.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Schedule {
@@ -75,10 +79,37 @@ pub fn default_margin_ns(period_ns: f64) -> u64 {
     (period_ns / 10.0).min(1e6) as u64
 }
 
-/// Sleeps until the absolute monotonic time `t_ns` (`clock_nanosleep(TIMER_ABSTIME)`).
-/// Returns `false` when a signal interrupted the sleep and `stop()` says to stop; other
-/// interruptions resume the sleep. Returns at once when `t_ns` has passed.
+/// The longest a stop request can go unseen in [`sleep_until`]: its last stretch.
+pub const SLEEP_STOP_LATENCY_NS: u64 = 2_000_000;
+
+/// Longest single wait on the stop descriptor in [`sleep_until`]: a normal thread's poll may
+/// end a thousandth of its timeout late (Linux), which must stay inside the last stretch.
+const STOP_WAIT_CHUNK_NS: u64 = 1_000_000_000;
+
+/// Sleeps until the absolute monotonic time `t_ns`. Returns `false` when a stop was requested
+/// during the sleep and `stop()` says to stop; other interruptions resume the sleep. Returns at
+/// once when `t_ns` has passed.
+///
+/// All but the last [`SLEEP_STOP_LATENCY_NS`] waits on the stop descriptor
+/// (`runtime::signals::wait_for_stop`), so a stop that no EINTR reports (a signal taken by
+/// another thread, or one that landed just before the sleep) ends a long sleep too; the last
+/// stretch is one `clock_nanosleep(TIMER_ABSTIME)` to `t_ns`, whose wake-up the plant measures.
 pub fn sleep_until(t_ns: u64, stop: &dyn Fn() -> bool) -> bool {
+    loop {
+        let left = t_ns.saturating_sub(mono_now_ns());
+        if left <= SLEEP_STOP_LATENCY_NS {
+            break;
+        }
+        let chunk = (left - SLEEP_STOP_LATENCY_NS).min(STOP_WAIT_CHUNK_NS);
+        if runtime::signals::wait_for_stop(Duration::from_nanos(chunk)) {
+            if stop() {
+                return false;
+            }
+            // a stop this caller does not act on: the descriptor stays readable, so sleep the
+            // rest without it rather than spin
+            break;
+        }
+    }
     let ts = libc::timespec {
         tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
         tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,

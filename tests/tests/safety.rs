@@ -893,6 +893,35 @@ fn a_stop_taken_by_another_thread_ends_the_plants_torque_wait_at_once() {
     drop(ctl);
 }
 
+/// And for the realtime plant between periods (time scale 0.02: 5 s until its first period):
+/// a SIGTERM taken by another of its threads ends the sleep within its last 2 ms stretch
+/// (`plant::schedule::sleep_until` waits on the stop eventfd until then), exit 143 with the
+/// final sample's 0.5 s wait and the summary written.
+#[test]
+fn a_stop_taken_by_another_thread_ends_the_realtime_plants_sleep_at_once() {
+    let dir = TempDir::new("plantsleep");
+    let prefix = unique_prefix("psl");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let cfg = IpcConfig::new(&prefix).unwrap();
+    let mut ctl = runtime::ipc::ControllerEndpoint::new(&cfg).unwrap();
+    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--mode", "realtime", "--time-scale", "0.02", "--duration", "100"]));
+    assert!(ctl.wait_for_plant(Duration::from_secs(60)).unwrap(), "the plant never appeared");
+    // its set-up after the endpoint takes milliseconds; should the signal still come before
+    // the sleep, the loop's look at the stop flag ends it just as soon
+    std::thread::sleep(Duration::from_millis(300));
+    let others = other_threads(plant.pid());
+    assert!(!others.is_empty(), "the plant has no thread besides its main one");
+    let t0 = Instant::now();
+    signal_thread(plant.pid(), others[others.len() - 1], libc::SIGTERM);
+    let o = plant.finish();
+    let took = t0.elapsed();
+    assert_eq!(o.status.code(), Some(143), "plant on SIGTERM: {}", stderr(&o));
+    assert!(took < Duration::from_secs(3), "the plant took {took:?} to end (its first period starts 5 s after the start)");
+    let s = read_json(&dir.join("p/summary.json"));
+    assert_eq!(s["outcome"], "interrupted", "{s}");
+    drop(ctl);
+}
+
 /// `controller bench` with its round trips (iceoryx2 bare, with the recorder and with
 /// `--listen`, and a Unix socket) leaves no file of its prefixes, in /dev/shm or under the
 /// iceoryx2 root, and no peer process: each peer ends on SIGTERM and drops its ports and

@@ -177,6 +177,28 @@ impl From<Stopped> for std::io::Error {
     }
 }
 
+/// Waits up to `timeout` or until a stop is requested, whichever comes first; `true`: a stop
+/// was requested. It polls [`stop_fd`], so a request that no EINTR reports (a signal taken by
+/// another thread, or one that landed just before the wait) ends it too. Before [`install`]
+/// there is no descriptor and it just sleeps. Like every poll timeout on Linux, a normal
+/// (not real-time) thread's may end up to about a thousandth of `timeout` late.
+pub fn wait_for_stop(timeout: std::time::Duration) -> bool {
+    if stop_requested() {
+        return true;
+    }
+    let Some(fd) = stop_fd() else {
+        std::thread::sleep(timeout);
+        return stop_requested();
+    };
+    let ns = timeout.as_nanos().min(i64::MAX as u128) as u64;
+    let ts = libc::timespec { tv_sec: (ns / 1_000_000_000) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as libc::c_long };
+    let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    // SAFETY: one valid pollfd, a valid timespec, no signal mask change. Its result is not
+    // needed: the flag says whether a stop came (EINTR from another signal is no stop).
+    unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+    stop_requested()
+}
+
 /// The first signal that requested the stop (0 if none).
 pub fn stop_signal() -> i32 {
     SIGNAL.load(Ordering::SeqCst)
