@@ -860,26 +860,17 @@ fn a_stop_taken_by_another_thread_ends_bench_echo_at_once() {
     assert!(took < Duration::from_secs(1), "bench-echo took {took:?} to end");
 }
 
-/// The same for the plant waiting for a torque in lockstep (a controller that has not answered
-/// yet, a 60 s lockstep watchdog): a SIGTERM taken by another of its threads ends the run at once,
-/// exit 143, with the final sample's 0.5 s wait for an answer and the summary written.
-#[test]
-fn a_stop_taken_by_another_thread_ends_the_plants_torque_wait_at_once() {
-    let dir = TempDir::new("plantstop");
-    let prefix = unique_prefix("pst");
+/// A plant (`args`) against this test's controller endpoint: `into_the_wait` brings it to the
+/// wait under test, then one of its threads other than the main one takes a SIGTERM. It must
+/// end within 3 s (its final sample's 0.5 s wait for an answer included), exit 143, with the
+/// summary of an interrupted run written.
+fn plant_stops_at_once_on_a_stop_taken_by_another_thread(tag: &str, args: &[&str], into_the_wait: impl FnOnce(&mut runtime::ipc::ControllerEndpoint)) {
+    let dir = TempDir::new(tag);
+    let prefix = unique_prefix(tag);
     let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let cfg = IpcConfig::new(&prefix).unwrap();
-    let mut ctl = runtime::ipc::ControllerEndpoint::new(&cfg).unwrap();
-    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--mode", "lockstep", "--lockstep-watchdog-s", "60"]));
-    // its first state: the plant now waits for the answer, which never comes
-    let first = loop {
-        match ctl.wait_state(Duration::from_secs(60)).unwrap() {
-            runtime::ipc::WaitResult::Received(s) => break s,
-            runtime::ipc::WaitResult::Timeout => panic!("the plant published no state"),
-            other => panic!("waiting for the plant's first state: {other:?}"),
-        }
-    };
-    assert_eq!(first.seq, 0);
+    let mut ctl = runtime::ipc::ControllerEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), args));
+    into_the_wait(&mut ctl);
     let others = other_threads(plant.pid());
     assert!(!others.is_empty(), "the plant has no thread besides its main one");
     let t0 = Instant::now();
@@ -890,36 +881,32 @@ fn a_stop_taken_by_another_thread_ends_the_plants_torque_wait_at_once() {
     assert!(took < Duration::from_secs(3), "the plant took {took:?} to end");
     let s = read_json(&dir.join("p/summary.json"));
     assert_eq!(s["outcome"], "interrupted", "{s}");
-    drop(ctl);
+}
+
+/// The same for the plant waiting for a torque in lockstep (a controller that has not answered
+/// yet, a 60 s lockstep watchdog).
+#[test]
+fn a_stop_taken_by_another_thread_ends_the_plants_torque_wait_at_once() {
+    plant_stops_at_once_on_a_stop_taken_by_another_thread("pst", &["--mode", "lockstep", "--lockstep-watchdog-s", "60"], |ctl| {
+        // its first state: the plant now waits for the answer, which never comes
+        match ctl.wait_state(Duration::from_secs(60)).unwrap() {
+            runtime::ipc::WaitResult::Received(s) => assert_eq!(s.seq, 0),
+            other => panic!("waiting for the plant's first state: {other:?}"),
+        }
+    });
 }
 
 /// And for the realtime plant between periods (time scale 0.02: 5 s until its first period):
-/// a SIGTERM taken by another of its threads ends the sleep within its last 2 ms stretch
-/// (`plant::schedule::sleep_until` waits on the stop eventfd until then), exit 143 with the
-/// final sample's 0.5 s wait and the summary written.
+/// the sleep ends within its last 2 ms stretch (`plant::schedule::sleep_until` waits on the
+/// stop eventfd until then).
 #[test]
 fn a_stop_taken_by_another_thread_ends_the_realtime_plants_sleep_at_once() {
-    let dir = TempDir::new("plantsleep");
-    let prefix = unique_prefix("psl");
-    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let cfg = IpcConfig::new(&prefix).unwrap();
-    let mut ctl = runtime::ipc::ControllerEndpoint::new(&cfg).unwrap();
-    let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join("p"), &["--mode", "realtime", "--time-scale", "0.02", "--duration", "100"]));
-    assert!(ctl.wait_for_plant(Duration::from_secs(60)).unwrap(), "the plant never appeared");
-    // its set-up after the endpoint takes milliseconds; should the signal still come before
-    // the sleep, the loop's look at the stop flag ends it just as soon
-    std::thread::sleep(Duration::from_millis(300));
-    let others = other_threads(plant.pid());
-    assert!(!others.is_empty(), "the plant has no thread besides its main one");
-    let t0 = Instant::now();
-    signal_thread(plant.pid(), others[others.len() - 1], libc::SIGTERM);
-    let o = plant.finish();
-    let took = t0.elapsed();
-    assert_eq!(o.status.code(), Some(143), "plant on SIGTERM: {}", stderr(&o));
-    assert!(took < Duration::from_secs(3), "the plant took {took:?} to end (its first period starts 5 s after the start)");
-    let s = read_json(&dir.join("p/summary.json"));
-    assert_eq!(s["outcome"], "interrupted", "{s}");
-    drop(ctl);
+    plant_stops_at_once_on_a_stop_taken_by_another_thread("psl", &["--mode", "realtime", "--time-scale", "0.02", "--duration", "100"], |ctl| {
+        assert!(ctl.wait_for_plant(Duration::from_secs(60)).unwrap(), "the plant never appeared");
+        // its set-up after the endpoint takes milliseconds; should the signal still come
+        // before the sleep, the loop's look at the stop flag ends it just as soon
+        std::thread::sleep(Duration::from_millis(300));
+    });
 }
 
 /// `controller bench` with its round trips (iceoryx2 bare, with the recorder and with
