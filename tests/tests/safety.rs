@@ -833,23 +833,29 @@ fn signal_thread(pid: i32, tid: i32, sig: i32) {
     assert_eq!(rc, 0, "tgkill({pid}, {tid}): {}", std::io::Error::last_os_error());
 }
 
-/// A stop ends `controller bench-echo`'s blocking wait at once however it arrives: a SIGTERM
-/// taken by one of its other threads (its main thread waits in ppoll and sees no EINTR), and
-/// the same holds for one that lands after an answer and before the next wait (how the bench
-/// ends its peer): the wait polls the stop eventfd. (Without it the peer ended only at its
-/// wait's 5 s timeout.)
-#[test]
-fn a_stop_taken_by_another_thread_ends_bench_echo_at_once() {
-    let prefix = unique_prefix("bes");
-    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+/// `controller bench-echo` (blocking waits) on `prefix`, and this test's plant endpoint after
+/// one answered round trip (the peer is set up and waiting for the next state).
+fn answering_echo_peer(prefix: &str) -> (Proc, PlantEndpoint) {
     let mut c = command("controller");
-    c.args(["bench-echo", "--prefix", &prefix, "--wait", "block"]);
+    c.args(["bench-echo", "--prefix", prefix, "--wait", "block"]);
     let echo = Proc::spawn("controller bench-echo", c);
-    let mut ep = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
+    let mut ep = PlantEndpoint::new(&IpcConfig::new(prefix).unwrap()).unwrap();
     assert!(ep.wait_for_controller(Duration::from_secs(60)).unwrap(), "the echo peer never appeared");
     let run = new_run_id();
     ep.publish_state(&StateSample::new(run, 0, 0.0, [0.0; 5], 0)).unwrap();
     assert!(wait_answer(&mut ep, run, Some(0)), "the echo peer did not answer");
+    (echo, ep)
+}
+
+/// A stop ends `controller bench-echo`'s blocking wait at once however it arrives: a SIGTERM
+/// taken by one of its other threads (its main thread waits in ppoll and sees no EINTR), and
+/// the same holds for one that lands after an answer and before the next wait (how the bench
+/// ends its peer): the wait polls the stop eventfd.
+#[test]
+fn a_stop_taken_by_another_thread_ends_bench_echo_at_once() {
+    let prefix = unique_prefix("bes");
+    let _domain = runtime::ipc::ScratchDomain::new(&prefix);
+    let (echo, _ep) = answering_echo_peer(&prefix);
     let others = other_threads(echo.pid());
     assert!(!others.is_empty(), "bench-echo has no thread besides its main one");
     let t0 = Instant::now();
@@ -918,15 +924,8 @@ fn bench_round_trips_leave_no_segment_and_no_peer() {
     // the echo peer: SIGTERM ends it at once with exit 0, having dropped its ports
     let prefix = unique_prefix("bre");
     let _domain = runtime::ipc::ScratchDomain::new(&prefix);
-    let mut c = command("controller");
-    c.args(["bench-echo", "--prefix", &prefix, "--wait", "block"]);
-    let echo = Proc::spawn("controller bench-echo", c);
     {
-        let mut ep = PlantEndpoint::new(&IpcConfig::new(&prefix).unwrap()).unwrap();
-        assert!(ep.wait_for_controller(Duration::from_secs(60)).unwrap(), "the echo peer never appeared");
-        let run = new_run_id();
-        ep.publish_state(&StateSample::new(run, 0, 0.0, [0.0; 5], 0)).unwrap();
-        assert!(wait_answer(&mut ep, run, Some(0)), "the echo peer did not answer");
+        let (echo, _ep) = answering_echo_peer(&prefix);
         let t0 = Instant::now();
         echo.signal(libc::SIGTERM);
         let o = echo.finish();
