@@ -343,6 +343,30 @@ fn sigterm_during_start_up_ends_the_controller_promptly() {
     }
 }
 
+/// The same with its plant starting beside it, both signalled together: while the two open the
+/// prefix's services, a signal interrupts iceoryx2's system calls, which iceoryx2 reports as a
+/// failed set-up step (`PublishSubscribeCreateError(Interrupt)` and the like); each process
+/// still ends with 143 (or by the signal before its handler existed), never exit 1. The
+/// controller may also end `plant_aborted` (4): the plant's `ABORTED` final, sent on its own
+/// stop, can come before the controller's signal (docs/faults.md).
+#[test]
+fn sigterm_while_both_processes_start_ends_each_with_143() {
+    let dir = TempDir::new("earlypair");
+    // every millisecond: the window is a few of them wide
+    for (i, delay_ms) in (0..=60).enumerate() {
+        let prefix = unique_prefix("epr");
+        let ctl = Proc::spawn("controller", controller_cmd(&prefix, &dir.join(format!("c{i}")), &["--plant-timeout-s", "30"]));
+        let plant = Proc::spawn("plant", plant_cmd(&prefix, &dir.join(format!("p{i}")), &["--controller-timeout-s", "30"]));
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        plant.signal(libc::SIGTERM);
+        ctl.signal(libc::SIGTERM);
+        let (p, c) = (plant.finish(), ctl.finish());
+        assert!(matches!(p.status.code(), Some(143) | None), "SIGTERM at {delay_ms} ms: plant {:?}\n{}", p.status, stderr(&p));
+        assert!(matches!(c.status.code(), Some(143 | 4) | None), "SIGTERM at {delay_ms} ms: controller {:?}\n{}", c.status, stderr(&c));
+        let _ = IpcConfig::new(&prefix).unwrap().remove_leftovers();
+    }
+}
+
 /// Hostile inputs: a device, a FIFO, an oversized file, too many cases; each is refused with
 /// exit 2 naming the option, promptly, by every binary that reads it; a signal ends a wait.
 /// (At 202efe5 `--config /dev/zero` took gigabytes and a FIFO blocked past SIGTERM.)

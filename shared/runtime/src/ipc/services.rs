@@ -66,9 +66,9 @@ pub(super) fn create_node(config: &iceoryx2::config::Config, names: &ServiceName
         });
         match created {
             Ok(node) => break node,
-            Err(NodeCreationFailure::UnableToGenerateUniqueNodeId) if crate::signals::stop_requested() => {
-                return Err(IpcError::Interrupted);
-            }
+            // any failure once a stop was requested: iceoryx2 reports a system call that the
+            // signal interrupted as its own error (no retry under SA_RESTART)
+            Err(_) if crate::signals::stop_requested() => return Err(IpcError::Interrupted),
             Err(NodeCreationFailure::UnableToGenerateUniqueNodeId) if attempt < SETUP_RETRIES && started.elapsed() < NODE_SETUP_LIMIT => {
                 attempt += 1;
                 if iox_domain::remove_stale_management_segments(config, &names.iceoryx2_prefix, HUNG_AFTER) == 0 {
@@ -150,6 +150,11 @@ fn open_retrying<T, E: std::fmt::Debug>(
             Ok(f) => return Ok(f),
             Err(e) => e,
         };
+        // e.g. `PublishSubscribeCreateError(Interrupt)`: the stop signal interrupted one of
+        // iceoryx2's system calls; no retry, whatever the error says
+        if crate::signals::stop_requested() {
+            return Err(IpcError::Interrupted);
+        }
         match classify(&e) {
             OpenFailure::Transient if attempt < SETUP_RETRIES => std::thread::sleep(SETUP_RETRY_PAUSE),
             // a definition younger than HUNG_AFTER may still be finished by its creator: wait
@@ -166,7 +171,7 @@ fn open_retrying<T, E: std::fmt::Debug>(
             OpenFailure::Setting(setting, required) => {
                 return Err(IpcError::Settings { service: name.to_string(), setting, found: format!("another value (iceoryx2: {e:?})"), required })
             }
-            _ => return Err(IpcError::Setup { step, name: name.to_string(), detail: format!("{e:?}") }),
+            _ => return Err(setup_err(step, name, e)),
         }
         attempt += 1;
     }
@@ -306,7 +311,12 @@ pub(super) fn check_event_settings(f: event_factory::PortFactory<Svc>, name: &st
     Ok(f)
 }
 
+/// A failed set-up step; `Interrupted` when a stop was requested meanwhile (iceoryx2 turns a
+/// system call the signal interrupted into an error of the step), so the caller exits 128 + n.
 pub(super) fn setup_err(step: &'static str, name: &str, e: impl Debug) -> IpcError {
+    if crate::signals::stop_requested() {
+        return IpcError::Interrupted;
+    }
     IpcError::Setup {
         step,
         name: name.to_string(),
