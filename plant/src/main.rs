@@ -283,6 +283,15 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     let steps = config.simulation.steps() as u64;
     let mut first_seq = 0;
     if let Some(path) = &cli.resume_from {
+        // the file this run replaces as it starts: its rows would be lost
+        let own = cli.out.join("plant.csv");
+        if runtime::files::same_file(path, &own) {
+            return Err(Fail::BadInput(format!(
+                "--resume-from {}: is this run's own output {} (--out), which the resumed run would replace; resume into another --out",
+                path.display(),
+                own.display()
+            )));
+        }
         match resume_point(path, &plant, &config)? {
             Some((seq, z, u)) => {
                 plant.set_state(z);

@@ -658,7 +658,8 @@ fn a_prefix_too_long_for_the_socket_paths_is_bad_input() {
 }
 
 /// Values that would make a run meaningless are refused under the key the user wrote; the
-/// plant checks its own state every period and a non-finite one ends the run with exit 1.
+/// plant checks its own state every period and a non-finite one ends the run with exit 1. A
+/// record to resume from must be plausible and must not be the file the run replaces.
 /// (At 202efe5 mass 1e-308 ran to exit 0 with a NaN state, and period_s = 1e308 was refused
 /// as --lockstep-watchdog-s.)
 #[test]
@@ -708,6 +709,21 @@ fn implausible_values_and_doctored_rows_to_resume_from_are_refused_naming_the_ke
         let out = run("plant", plant_cmd(&unique_prefix("res"), &dir.join(format!("dp{i}")), &["--resume-from", rec.to_str().unwrap()]));
         expect_exit(&format!("plant --resume-from a row with seq {seq}, t {t}, v {v}"), &out, 2, &["--resume-from", words]);
         assert!(t0.elapsed() < std::time::Duration::from_secs(1), "took {:?}", t0.elapsed());
+    }
+    // the record this run would replace as it starts (also through a link): refused, kept
+    let own = dir.join("own");
+    std::fs::create_dir_all(&own).unwrap();
+    let line = "5,0.500000,1e0,2e0,0e0,0e0,0e0,4e0,0e0,0,ok,,,16,0,0,,1";
+    let mut row: Vec<&str> = line.split(',').collect();
+    row.resize(header.split(',').count(), "");
+    let record = format!("{header}\n{}\n", row.join(","));
+    let rec = own.join("plant.csv");
+    std::fs::write(&rec, &record).unwrap();
+    std::os::unix::fs::symlink(&rec, own.join("link.csv")).unwrap();
+    for given in [rec.clone(), own.join("link.csv")] {
+        let out = run("plant", plant_cmd(&unique_prefix("own"), &own, &["--resume-from", given.to_str().unwrap(), "--controller-timeout-s", "1"]));
+        expect_exit(&format!("plant --resume-from {} --out {}", given.display(), own.display()), &out, 2, &["--resume-from", "own output"]);
+        assert_eq!(std::fs::read_to_string(&rec).unwrap(), record, "the record to resume from was changed");
     }
 }
 

@@ -268,6 +268,14 @@ impl OutDir {
     }
 }
 
+/// Whether `a` and `b` name one existing file (links followed, hard links too).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
+}
+
 /// Whether `path` still names the file `file` is open on.
 fn still_at(file: &File, path: &Path) -> bool {
     match (file.metadata(), std::fs::symlink_metadata(path)) {
