@@ -518,7 +518,7 @@ impl Config {
         if s.duration_s / s.period_s > 1e7 {
             return Err(ConfigError::new(
                 "simulation.duration_s",
-                format!("{} gives more than 1e7 steps of period {} s", s.duration_s, s.period_s),
+                format!("{} s gives more than 1e7 steps of period {} s (--duration sets it too)", s.duration_s, s.period_s),
             ));
         }
         if s.rk4_substeps == 0 || s.rk4_substeps > 10_000 {
@@ -887,6 +887,10 @@ mod tests {
             assert_eq!(e.field, "simulation.duration_s", "{e}");
             assert!(e.to_string().contains("no control step"), "{e}");
         }
+        // too many steps: the message names the option that usually sets it
+        let e = err("[simulation]\nduration_s = 1e8");
+        assert_eq!(e.field, "simulation.duration_s", "{e}");
+        assert!(e.to_string().contains("more than 1e7 steps") && e.to_string().contains("--duration"), "{e}");
     }
 
     /// A fixed-size array with more (or fewer) elements than it has is refused, naming the
