@@ -269,7 +269,10 @@ fn real_main(cli: &Cli) -> Result<u8, Fail> {
     runtime::notify::init_from_env().map_err(|e| Fail::BadInput(e.to_string()))?;
     let ipc = IpcConfig::new(&cli.prefix)
         .and_then(|c| c.with_root_from(cli.iceoryx2_root.as_deref(), &config))
-        .map_err(|e| Fail::BadInput(e.to_string()))?;
+        .map_err(|e| match e {
+            IpcError::InvalidPrefix(p) => Fail::BadInput(format!("--prefix: {p}")),
+            e => Fail::BadInput(e.to_string()),
+        })?;
     let wait = match cli.wait {
         WaitStrategy::Block => WaitMode::Block,
         WaitStrategy::Spin => WaitMode::SpinThenBlock { spin_us: cli.spin_us },

@@ -282,10 +282,11 @@ impl<'a> SetUp<'a> {
         let argv = provenance::argv();
         let provenance = provenance::Provenance::collect(&format!("rehearse {}", env!("CARGO_PKG_VERSION")), &argv, std::time::SystemTime::now());
         let rt_check = runtime::rt::RtArgs { cpu: cli.plant_cpu, fifo_priority: cli.fifo_priority.map(|p| p.saturating_add(1).min(99)), mlockall: false, strict_rt: false };
-        rt_check.validate().map_err(|e| bad(format!("plant {e}")))?;
+        // the processes' own option is --cpu; here the user wrote --plant-cpu / --controller-cpu
+        rt_check.validate().map_err(|e| bad(format!("plant {}", e.to_string().replacen("--cpu", "--plant-cpu", 1))))?;
         runtime::rt::RtArgs { cpu: cli.controller_cpu, fifo_priority: cli.fifo_priority, mlockall: false, strict_rt: false }
             .validate()
-            .map_err(|e| bad(format!("controller {e}")))?;
+            .map_err(|e| bad(format!("controller {}", e.to_string().replacen("--cpu", "--controller-cpu", 1))))?;
         let (controller_bin, plant_bin, bridge_bin) = locate_binaries(cli.two_host.is_some(), cli.record.is_some())?;
         let recorder_bin = controller_bin.with_file_name("recorder");
         if cli.record.is_some() && !recorder_bin.is_file() {

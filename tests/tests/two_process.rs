@@ -385,7 +385,7 @@ fn ctrl_c_stops_both_processes_with_their_outputs_written() {
 
 #[test]
 fn bad_input_exits_2_naming_the_field() {
-    let cases: [(&str, &[&str], &str); 13] = [
+    let cases: [(&str, &[&str], &str); 16] = [
         // a true plant's scales: the configuration's plausible range, named as the option
         ("plant", &["--mass-scale", "1e-320"], "--mass-scale"),
         ("controller", &["offline", "--mass-scale", "0"], "--mass-scale"),
@@ -399,8 +399,12 @@ fn bad_input_exits_2_naming_the_field() {
         ("rehearse", &["--prefix", "a/b"], "prefix"),
         ("plant", &["--mass-scale", "-1"], "--mass-scale"),
         ("plant", &["--time-scale", "inf"], "--time-scale"),
-        ("plant", &["--prefix", "no spaces"], "prefix"),
+        ("plant", &["--prefix", "no spaces"], "--prefix"),
         ("plant", &["--config", "/nonexistent/x.toml"], "--config"),
+        // rehearse's own names for the processes' --cpu, and --duration for too many steps
+        ("rehearse", &["--plant-cpu", "4096"], "--plant-cpu"),
+        ("rehearse", &["--controller-cpu", "4096"], "--controller-cpu"),
+        ("rehearse", &["--duration", "1e8"], "--duration"),
     ];
     testkit::assert_bad_input(&cases);
     // a garbage configuration file
