@@ -530,7 +530,7 @@ fn assert_outage_then_resumed(l: &Layout, min_held: u64) -> (u64, f64) {
 // ---------------------------------------------------------------------------------------------
 // tests
 
-/// The tests, in a module of their own so that `tests/run-all.sh` can run them beside the
+/// The tests, in a module of their own so that `tests/parallel-two-hosts.sh` can run them beside the
 /// other binaries (`--test two_hosts`) and leave them out of the main group (`--skip two_hosts::`).
 mod two_hosts {
     use super::*;

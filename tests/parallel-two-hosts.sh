@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Every test, Rust and Python: the tests of
-#   cargo test --release --workspace --all-features --no-fail-fast && python/.venv/bin/python -m pytest -q tests/python
-# run as two groups side by side once everything is built. The two-host tests
-# (bridge/tests/two_hosts.rs, module `two_hosts`: real-time loops at time scale 2 that mostly
-# wait) and then pytest run beside the other Rust test binaries, which keep about one of the two
-# cores busy. Both groups always run to the end; the exit status is 0 only if both passed. The
-# side group's output is printed after the main group's.
+# Runs the `cargo test ...` command it is given with the two-host tests beside the other test
+# binaries: the README's test command is
+#   ./tests/parallel-two-hosts.sh cargo test --release --workspace --all-features --no-fail-fast
+# It builds every test target first (the command with --no-run), then runs two groups side by
+# side: the command with `--test two_hosts` (bridge/tests/two_hosts.rs, module `two_hosts`:
+# real-time loops at time scale 2 that mostly wait, about 130 s), and the command with
+# `-- --skip two_hosts::` (every other test binary, one after another, about one core busy).
+# Both groups run to the end; exit 0 only if both passed. The two-host group's output is
+# printed after the other's.
 #
 # Both groups stay in this script's process group, as a plain `cargo test` would: Ctrl-C, or
 # a timeout that signals the group, reaches every test process. A stop signal to the script
@@ -13,10 +15,20 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-cargo_test=(cargo test --release --workspace --all-features)
+if [[ ${1:-} != cargo || ${2:-} != test ]]; then
+    echo "usage: $0 cargo test [cargo options, no --]" >&2
+    exit 2
+fi
+for arg in "$@"; do
+    if [[ $arg == -- ]]; then
+        echo "$0: no '--' (test binary arguments): the groups add their own" >&2
+        exit 2
+    fi
+done
+cargo_test=("$@")
 
 if ! side_log=$(mktemp "${TMPDIR:-/tmp}/labmate-tests-side.XXXXXX"); then
-    echo "run-all: cannot make a file in ${TMPDIR:-/tmp} (TMPDIR) for the side group's output" >&2
+    echo "$0: cannot make a file in ${TMPDIR:-/tmp} (TMPDIR) for the two-host group's output" >&2
     exit 1
 fi
 main='' side=''
@@ -57,7 +69,7 @@ end_groups() {
 
 print_side() {
     echo
-    echo "==== two-host tests, then pytest (run beside the above) ===="
+    echo "==== the two-host tests (run beside the above) ===="
     cat "$side_log"
 }
 
@@ -78,15 +90,12 @@ trap 'stopped 143' TERM
 
 (
     trap - INT QUIT
-    rc=0
-    "${cargo_test[@]}" --test two_hosts || rc=$?
-    python/.venv/bin/python -m pytest -q tests/python || rc=$?
-    exit "$rc"
+    exec "${cargo_test[@]}" --test two_hosts
 ) </dev/null >"$side_log" 2>&1 &
 side=$!
 (
     trap - INT QUIT
-    exec "${cargo_test[@]}" --no-fail-fast -- --skip two_hosts::
+    exec "${cargo_test[@]}" -- --skip two_hosts::
 ) </dev/null &
 main=$!
 
@@ -102,7 +111,7 @@ rm -f "$side_log"
 trap - EXIT
 
 if [[ $main_rc -ne 0 || $side_rc -ne 0 ]]; then
-    echo "run-all: FAILED (Rust tests exit $main_rc; two-host tests and pytest exit $side_rc)" >&2
+    echo "$0: FAILED (the other tests exit $main_rc; the two-host tests exit $side_rc)" >&2
     exit 1
 fi
-echo "run-all: every test passed"
+echo "$0: both groups passed"
