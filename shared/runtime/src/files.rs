@@ -270,18 +270,16 @@ impl OutDir {
 
 /// Whether `a` and `b` name one existing file (links followed, hard links too).
 pub fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::metadata(a), std::fs::metadata(b)) {
-        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
-        _ => false,
-    }
+    same_inode(std::fs::metadata(a), std::fs::metadata(b))
 }
 
 /// Whether `path` still names the file `file` is open on.
 fn still_at(file: &File, path: &Path) -> bool {
-    match (file.metadata(), std::fs::symlink_metadata(path)) {
-        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
-        _ => false,
-    }
+    same_inode(file.metadata(), std::fs::symlink_metadata(path))
+}
+
+fn same_inode(a: std::io::Result<std::fs::Metadata>, b: std::io::Result<std::fs::Metadata>) -> bool {
+    matches!((a, b), (Ok(a), Ok(b)) if a.dev() == b.dev() && a.ino() == b.ino())
 }
 
 /// The pid written in a held lock file ("unknown" when it has none yet).
