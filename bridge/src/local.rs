@@ -375,7 +375,7 @@ pub fn wait_readable(fds: &[RawFd], timeout: Duration) -> std::io::Result<Readin
         p.fd = *fd;
     }
     let ns = timeout.as_nanos().min(i64::MAX as u128) as u64;
-    let ts = libc::timespec { tv_sec: (ns / 1_000_000_000) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as libc::c_long };
+    let ts = shared::contract::timespec_of_ns(ns);
     // SAFETY: n valid pollfds, a valid timespec, no signal mask change.
     let rc = unsafe { libc::ppoll(pfds.as_mut_ptr(), n as libc::nfds_t, &ts, core::ptr::null()) };
     if rc > 0 {

@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use shared::contract::mono_now_ns;
+use shared::contract::{mono_now_ns, timespec_of_ns};
 
 /// Absolute period schedule.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -110,10 +110,7 @@ pub fn sleep_until(t_ns: u64, stop: &dyn Fn() -> bool) -> bool {
             break;
         }
     }
-    let ts = libc::timespec {
-        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
-    };
+    let ts = timespec_of_ns(t_ns);
     loop {
         // SAFETY: valid timespec; the remaining-time pointer may be null with TIMER_ABSTIME.
         let rc = unsafe {

@@ -581,6 +581,13 @@ pub fn mono_now_ns() -> u64 {
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// `ns` nanoseconds as a `timespec`: a timeout, or an absolute `CLOCK_MONOTONIC` time as
+/// [`mono_now_ns`] gives it (its inverse).
+#[inline]
+pub fn timespec_of_ns(ns: u64) -> libc::timespec {
+    libc::timespec { tv_sec: (ns / 1_000_000_000) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as libc::c_long }
+}
+
 /// A fresh, practically unique run identifier (never 0): pid, wall-clock time, monotonic time
 /// and a per-process counter mixed with splitmix64.
 pub fn new_run_id() -> u64 {

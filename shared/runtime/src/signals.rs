@@ -191,7 +191,7 @@ pub fn wait_for_stop(timeout: std::time::Duration) -> bool {
         return stop_requested();
     };
     let ns = timeout.as_nanos().min(i64::MAX as u128) as u64;
-    let ts = libc::timespec { tv_sec: (ns / 1_000_000_000) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as libc::c_long };
+    let ts = shared::contract::timespec_of_ns(ns);
     let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     // SAFETY: one valid pollfd, a valid timespec, no signal mask change. Its result is not
     // needed: the flag says whether a stop came (EINTR from another signal is no stop).

@@ -229,10 +229,7 @@ impl<Out: Payload, In: Payload> Link<Out, In> {
             libc::pollfd { fd: stop_fd.unwrap_or(-1), events: libc::POLLIN, revents: 0 },
         ];
         let n = if stop_fd.is_some() { 2 } else { 1 };
-        let ts = libc::timespec {
-            tv_sec: (timeout_ns / 1_000_000_000).min(i64::MAX as u64) as libc::time_t,
-            tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
-        };
+        let ts = shared::contract::timespec_of_ns(timeout_ns);
         // SAFETY: `n` valid pollfds, valid timespec, no signal mask change.
         let rc = unsafe { libc::ppoll(pfds.as_mut_ptr(), n, &ts, core::ptr::null()) };
         if rc > 0 && pfds[1].revents != 0 {

@@ -164,7 +164,7 @@ impl ObserverEndpoint {
         let fds = self.listeners.as_ref().map_or([-1, -1], |(s, t)| unsafe { [s.file_descriptor().native_handle(), t.file_descriptor().native_handle()] });
         let mut pfds = fds.map(|fd| libc::pollfd { fd, events: libc::POLLIN, revents: 0 });
         let ns = timeout.as_nanos().min(u64::MAX as u128) as u64;
-        let ts = libc::timespec { tv_sec: (ns / 1_000_000_000).min(i64::MAX as u64) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as libc::c_long };
+        let ts = shared::contract::timespec_of_ns(ns);
         // SAFETY: two valid pollfds, a valid timespec, no signal mask change.
         let rc = unsafe { libc::ppoll(pfds.as_mut_ptr(), pfds.len() as libc::nfds_t, &ts, core::ptr::null()) };
         if rc >= 0 {
