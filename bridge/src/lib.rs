@@ -8,11 +8,13 @@
 //! The `bridge` binary (cargo feature `zenoh`) adds the network half, and with it the link's
 //! security: the TLS material and its checks ([`tls`]), certificate generation ([`certs`]) and
 //! the count of refused peers ([`refusals`]).
+// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs);
+// only the network half writes to standard error
 #[cfg(feature = "zenoh")]
-// eprintln!/eprint! that never panic on a closed or hung-up standard error (runtime docs)
 #[macro_use]
 extern crate runtime;
 
+#[cfg(feature = "zenoh")]
 pub mod certs;
 pub mod exit;
 pub mod local;
