@@ -57,6 +57,10 @@ pub struct RunOptions {
     pub on_outside_design: OutsideDesignAction,
 }
 
+/// The shortest wall-clock time between two periodic summaries (they come every
+/// `CHECKPOINT_PERIODS` answers otherwise).
+const CHECKPOINT_MIN_INTERVAL: Duration = Duration::from_secs(1);
+
 /// How the run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -183,6 +187,8 @@ struct Session<'a> {
     line: Vec<u8>,
     /// Periodic summaries, written off this thread (a file replacement can block).
     checkpoints: FileWriter,
+    /// When the last periodic summary was built (see [`CHECKPOINT_MIN_INTERVAL`]).
+    last_checkpoint: Option<Instant>,
     run_id: u64,
     solve_rec: LatencyRecorder,
     step_rec: LatencyRecorder,
@@ -269,6 +275,7 @@ impl<'a> Session<'a> {
             fault_schedule: FaultSchedule::new(opts.faults.clone(), 0),
             last_state_ns: 0,
             last_u: [0.0, 0.0],
+            last_checkpoint: None,
             answered: 0,
             duplicates: 0,
             clamped: 0,
@@ -544,8 +551,10 @@ impl<'a> Session<'a> {
         write_row(&mut self.line, &record).map_err(|e| RunError::Io(e.to_string()))?;
         self.csv.write_row(&self.line)?;
         self.tracking.push(&record);
-        if self.answered.is_multiple_of(shared::records::CHECKPOINT_PERIODS) {
-            // Periodic summary, so a run killed later still leaves a recent one.
+        // Periodic summary, so a run killed later still leaves a recent one. Building it
+        // takes about 0.2 ms of this thread: at 1 kHz not every 50 periods.
+        if self.answered.is_multiple_of(shared::records::CHECKPOINT_PERIODS) && self.last_checkpoint.is_none_or(|at| at.elapsed() >= CHECKPOINT_MIN_INTERVAL) {
+            self.last_checkpoint = Some(Instant::now());
             self.write(None)?;
         }
         Ok(outcome)
