@@ -242,7 +242,12 @@ fn outputs_lines(screen: &mut String, i: &Inputs<'_>) {
     let figures = if i.cli.no_plots { "" } else { ", *.png" };
     say!(screen, "  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm{figures}; plant/ and controller/ hold each process's own", i.out.display());
     if let Some(r) = i.recording {
-        say!(screen, "  recording    {} (recorder exit {}); replay: controller replay {} --config {}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
+        // the options that built the law, so that the replay builds the same one
+        let law = match i.cli.law {
+            Some(shared::choice::LawKind::OfflineTable) => " --law offline-table".to_string(),
+            _ => format!(" --solver {} --gain-update {}", i.cli.solver.map_or("clarabel", |s| s.name()), i.cli.gain_update().name()),
+        };
+        say!(screen, "  recording    {} (recorder exit {}); replay: controller replay {} --config {}{law}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
     }
     for v in i.verdicts {
         say!(screen, "  criterion    {:<40} {:>12}  {}", v.criterion.to_string(), v.value.map_or("absent".into(), |x| format!("{x}")), if v.pass { "pass" } else { "FAIL" });

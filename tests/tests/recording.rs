@@ -146,6 +146,9 @@ fn a_recorded_lockstep_rehearsal_reads_back_bit_for_bit_and_replays() {
         c
     });
     expect_success("rehearse --record", &out);
+    // the replay line names the law's options, so that pasting it replays the same law
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains(&format!("--config {} --solver clarabel --gain-update sync", dir.join("run/config.toml").display())), "{stdout}");
     let summary = read_json(&dir.join("run/summary.json"));
     assert_eq!(summary["recording"]["exit"], 0, "{}", summary["recording"]);
 
