@@ -11,12 +11,12 @@ use std::time::Duration;
 
 use nalgebra::{Matrix2, Matrix2x5, Matrix5, Vector5};
 use shared::config::{Config, Formulation, VertexSet};
-use shared::model::{Input, State};
+use shared::model::{integrate_zoh, Input, State};
 use shared::reference::{Reference, ReferencePoint};
 
 use lmi::formulation::{empty_problem, fill_problem, model_error, structural_infeasibility, world_error, ModelSpec};
-use lmi::problem::{sym_sqrt, ProblemData};
-use lmi::solver::{solve_and_verify, LmiSolver, SolveStatus};
+use lmi::problem::{accepts, sym_sqrt, ProblemData};
+use lmi::solver::{solve_and_verify, LmiSolver, SolveOutcome, SolveStatus};
 
 /// What a step's accepted solve certifies: the ellipsoid e' Q^-1 e <= 1 and V = gamma e' Q^-1 e
 /// (checked on line by [`crate::assurance`]).
@@ -31,6 +31,9 @@ pub struct Certificate {
 pub enum GainSource {
     /// Solved and verified at this step.
     Fresh,
+    /// Solved in the previous period for the state the nominal model predicted for this step,
+    /// and verified at this step on the problem of the measured state (gain update `ahead`).
+    Ahead,
     /// The last accepted gain (this step's solve did not produce one).
     Fallback,
     /// No gain accepted yet: u = u_d.
@@ -41,6 +44,7 @@ impl GainSource {
     pub fn name(&self) -> &'static str {
         match self {
             GainSource::Fresh => "fresh",
+            GainSource::Ahead => "ahead",
             GainSource::Fallback => "fallback",
             GainSource::None => "none",
         }
@@ -82,6 +86,18 @@ pub trait ControlLaw: Send {
     fn set_initial_gain(&mut self, _gain: Matrix2x5<f64>) {}
     /// Changes the solve budget of later steps.
     fn set_budget(&mut self, _budget: Option<Duration>) {}
+    /// Called once the command `u` for the state z at time t has been sent: a law that solves
+    /// ahead (gain update `ahead`) solves the next step's problem here, off the answer's path.
+    fn after_answer(&mut self, _t: f64, _z: &State, _u: &Input) {}
+    /// Called before any step with the state and time the run is configured to start from: a
+    /// law that solves ahead solves the first step's problem here, so that the first answer
+    /// does not wait for a solve either.
+    fn before_first_step(&mut self, _t: f64, _z: &State) {}
+    /// Called before a step whose state says the plant did not apply the previous command
+    /// over the last period (it held an earlier one, or was in its safe state): a law that
+    /// solves ahead then answers a step its prediction misses with the last accepted gain at
+    /// once, rather than solving on a loop that is late already.
+    fn command_not_applied(&mut self) {}
     /// Why the problem is infeasible by construction, if it is.
     fn structural_infeasibility(&self) -> Option<String> {
         None
@@ -149,6 +165,22 @@ pub struct RhcController {
     last_gain: Option<Matrix2x5<f64>>,
     /// Q and gamma of the last accepted solve (that of `last_gain` once a step has solved).
     certificate: Option<Certificate>,
+    /// Gain update `ahead`: the next step's problem, solved after each answer.
+    ahead: Option<Ahead>,
+}
+
+/// The state of gain update `ahead` (see [`RhcController::solving_ahead`]).
+struct Ahead {
+    /// The predicted state's error is scaled by 1 + margin in the problem solved ahead, so
+    /// that a measured error up to that factor larger still lies in the solution's ellipsoid.
+    margin: f64,
+    rk4_substeps: u32,
+    /// The predicted problem (kept to stay allocation-free).
+    data: ProblemData,
+    /// The solve for the step at time `.0`.
+    prepared: Option<(f64, SolveOutcome)>,
+    /// The loop said the command the prediction assumed was not applied.
+    void: bool,
 }
 
 impl RhcController {
@@ -168,7 +200,34 @@ impl RhcController {
             verify_tolerance: config.controller.verify_tolerance,
             last_gain: None,
             certificate: None,
+            ahead: None,
         }
+    }
+
+    /// Gain update `ahead`: after each answer (see [`ControlLaw::after_answer`]) the law
+    /// predicts the next sample's state with the nominal model under the command it sent,
+    /// solves that step's problem (its error scaled by 1 + `config.controller.ahead_margin`)
+    /// within the budget, and at the next step applies that solution's gain if the solution
+    /// passes the verification on the problem of the measured state: a gain certified for the
+    /// step, with the solve off the answer's critical path (a solution made for an earlier
+    /// step whose state the loop skipped is judged the same way). A step without one (after a
+    /// rejected sample, or the first of a controller joining a running plant) and one whose
+    /// solution fails on the measured state solves at once, as the synchronous law, unless
+    /// the plant did not apply the command the prediction assumed
+    /// ([`ControlLaw::command_not_applied`]: the step then answers with the last accepted
+    /// gain); a step whose solve ahead ran out of budget or failed answers with the last
+    /// accepted gain, as a synchronous miss does.
+    /// The first step's problem is solved before the run for the configured initial state
+    /// ([`ControlLaw::before_first_step`]).
+    pub fn solving_ahead(mut self, config: &Config) -> RhcController {
+        self.ahead = Some(Ahead {
+            margin: config.controller.ahead_margin,
+            rk4_substeps: config.simulation.rk4_substeps,
+            data: empty_problem(&self.spec),
+            prepared: None,
+            void: false,
+        });
+        self
     }
 
     pub fn spec(&self) -> &ModelSpec {
@@ -203,12 +262,23 @@ impl RhcController {
         let u_d = reference.feed_forward(&self.nominal);
         let u_d_norm = u_d.norm();
         fill_problem(&self.spec, z, &reference, u_d_norm, &mut self.data);
-        let outcome = solve_and_verify(self.solver.as_mut(), &self.data, self.budget, self.verify_tolerance);
+        let void = self.ahead.as_mut().is_some_and(|a| std::mem::take(&mut a.void));
+        let (outcome, fresh) = match self.take_prepared(t) {
+            Some(prepared) => match self.checked_on_this_step(prepared) {
+                Ok(checked) => (checked, GainSource::Ahead),
+                // the plant held an earlier command: the loop is late already, and a solve
+                // now would make this answer late too; no solution, so the last accepted gain
+                // answers, and the next step is solved ahead again
+                Err(refuted) if void => (refuted, GainSource::Fallback),
+                Err(_) => (self.solve_now(), GainSource::Fresh),
+            },
+            None => (self.solve_now(), GainSource::Fresh),
+        };
         let (gain, source, gamma) = match outcome.accepted {
             Some((solution, f)) => {
                 self.last_gain = Some(f);
                 self.certificate = Some(Certificate { q: solution.q, gamma: solution.gamma });
-                (Some(f), GainSource::Fresh, Some(solution.gamma))
+                (Some(f), fresh, Some(solution.gamma))
             }
             None => match self.last_gain {
                 Some(f) => (Some(f), GainSource::Fallback, None),
@@ -230,6 +300,64 @@ impl RhcController {
             iterations: outcome.iterations,
             input_clamped,
         }
+    }
+
+    fn solve_now(&mut self) -> SolveOutcome {
+        solve_and_verify(self.solver.as_mut(), &self.data, self.budget, self.verify_tolerance)
+    }
+
+    /// The solve made ahead for the step at time t (taken: used once), or one made for an
+    /// earlier step that produced a solution: when the loop skipped that step's state, its
+    /// solution may still pass on this step's problem, which alone decides.
+    fn take_prepared(&mut self, t: f64) -> Option<SolveOutcome> {
+        let (at, outcome) = self.ahead.as_mut()?.prepared.take()?;
+        (at == t || outcome.accepted.is_some()).then_some(outcome)
+    }
+
+    /// A solve made ahead, judged on this step's problem (in `self.data`): Ok with its
+    /// solution if that passes the verification there, or with its own outcome if it produced
+    /// none (a budget or solver miss answers with the fallback gain, as in the synchronous
+    /// law); Err with a `verification_failed` outcome when its solution fails on the measured
+    /// state.
+    fn checked_on_this_step(&self, mut prepared: SolveOutcome) -> Result<SolveOutcome, SolveOutcome> {
+        let Some((solution, _)) = prepared.accepted else {
+            return Ok(prepared);
+        };
+        let start = std::time::Instant::now();
+        let holds = accepts(&self.data, &solution, self.verify_tolerance);
+        prepared.solve_time += start.elapsed();
+        if holds {
+            Ok(prepared)
+        } else {
+            Err(SolveOutcome { status: SolveStatus::VerificationFailed, accepted: None, ..prepared })
+        }
+    }
+
+    /// Gain update `ahead`: solves the next step's problem for the state the nominal model
+    /// predicts from z under the sent command u (see [`RhcController::solving_ahead`]).
+    fn solve_ahead(&mut self, t: f64, z: &State, u: &Input) {
+        let Some(ahead) = self.ahead.as_ref() else {
+            return;
+        };
+        let period = self.spec.period_s;
+        // the next sample's time as the loops compute it (k T), to the bit: the problem solved
+        // ahead is then that of the measured step whenever the prediction is exact
+        let t_next = ((t / period).round() + 1.0) * period;
+        let z_next = integrate_zoh(&self.nominal, z, u, period, ahead.rk4_substeps);
+        self.solve_for(t_next, &z_next);
+    }
+
+    /// Gain update `ahead`: solves, for the step at time t, the problem of the expected state z.
+    fn solve_for(&mut self, t: f64, z: &State) {
+        let Some(ahead) = self.ahead.as_mut() else {
+            return;
+        };
+        let reference = self.reference.at(t);
+        let u_d_norm = reference.feed_forward(&self.nominal).norm();
+        fill_problem(&self.spec, z, &reference, u_d_norm, &mut ahead.data);
+        ahead.data.e *= 1.0 + ahead.margin;
+        let outcome = solve_and_verify(self.solver.as_mut(), &ahead.data, self.budget, self.verify_tolerance);
+        ahead.prepared = Some((t, outcome));
     }
 }
 
@@ -253,6 +381,20 @@ impl ControlLaw for RhcController {
 
     fn update(&mut self, t: f64, z: &State) -> ControlOutput {
         RhcController::update(self, t, z)
+    }
+
+    fn after_answer(&mut self, t: f64, z: &State, u: &Input) {
+        self.solve_ahead(t, z, u);
+    }
+
+    fn before_first_step(&mut self, t: f64, z: &State) {
+        self.solve_for(t, z);
+    }
+
+    fn command_not_applied(&mut self) {
+        if let Some(ahead) = self.ahead.as_mut() {
+            ahead.void = true;
+        }
     }
 
     fn reference_at(&self, t: f64) -> ReferencePoint {

@@ -153,7 +153,8 @@ struct RunArgs {
     #[command(flatten)]
     law: LawArgs,
     /// Solve budget in ms, passed to the solver as its time limit (default:
-    /// controller.solve_budget_fraction x T in realtime, none in lockstep).
+    /// controller.solve_budget_fraction x T in realtime, with --gain-update ahead 0.7 T more;
+    /// none in lockstep).
     #[arg(long)]
     solve_budget_ms: Option<f64>,
     /// How to wait for state samples.
@@ -202,7 +203,9 @@ struct LawArgs {
     #[arg(long, value_parser = runtime::cli::choice::<SolverKind>(), default_value_t = SolverKind::Clarabel)]
     solver: SolverKind,
     /// sync: solve before answering (the paper's law); async: answer at once with the latest
-    /// gain while a worker thread solves for the newest state.
+    /// gain while a worker thread solves for the newest state; ahead: after answering, solve
+    /// the next step's problem for the state the nominal model predicts, and apply its gain
+    /// at the next step once it verifies on the measured state.
     #[arg(long, value_parser = runtime::cli::choice::<GainUpdate>(), default_value_t = GainUpdate::Sync)]
     gain_update: GainUpdate,
     /// With --law offline-table: load the table written by `controller table` instead of
@@ -216,9 +219,9 @@ struct LawArgs {
 
 impl LawArgs {
     fn prepare(&self, config: &Config) -> Result<LawChoice, LawError> {
-        if self.law == LawKind::OfflineTable && self.gain_update == GainUpdate::Async {
+        if self.law == LawKind::OfflineTable && self.gain_update != GainUpdate::Sync {
             // Harmless, so a warning: launchers may pass their realtime default through.
-            eprintln!("controller: --gain-update async has no effect with --law offline-table (the table law never solves on line)");
+            eprintln!("controller: --gain-update {} has no effect with --law offline-table (the table law never solves on line)", self.gain_update.name());
         }
         if self.law == LawKind::Online && self.table.is_some() {
             return Err(LawError::TableWithoutTableLaw);

@@ -130,6 +130,7 @@ impl LawChoice {
                 .map_err(LawError::Table),
             (None, GainUpdate::Sync) => Ok(Box::new(RhcController::new(config, spec, make_solver(self.solver), budget))),
             (None, GainUpdate::Async) => Ok(Box::new(crate::async_law::AsyncRhc::new(config, spec, make_solver(self.solver), budget))),
+            (None, GainUpdate::Ahead) => Ok(Box::new(RhcController::new(config, spec, make_solver(self.solver), budget).solving_ahead(config))),
         }
     }
 
@@ -199,6 +200,7 @@ pub fn simulate_monitored(
     let steps = sim.steps();
     let mut z = sim.initial_state();
     let mut records = Vec::with_capacity(steps);
+    controller.before_first_step(0.0, &z);
     for k in 0..steps {
         if let Some(period) = pace {
             // Absolute schedule: sample k at start + k period, never bursting to catch up;
@@ -219,6 +221,7 @@ pub fn simulate_monitored(
         let record = StepRecord { t, z, z_d, output, gain_age_steps: controller.gain_age_steps(), assurance, state_recv_mono_ns: None };
         sink(&record)?;
         records.push(record);
+        controller.after_answer(t, &z, &output.u);
         z = integrate_zoh(&truth, &z, &output.u, sim.period_s, sim.rk4_substeps);
         progress(k + 1, steps);
     }
@@ -407,5 +410,7 @@ pub fn build_law(config: &Config, choice: &LawChoice, seed: bool) -> Result<(Box
             None => eprintln!("controller: no initial gain for the configured z(0) (problem not solved); steps fall back to u = u_d until one is"),
         }
     }
+    // as the offline loop does (`simulate_monitored`), so that lockstep stays its bits
+    law.before_first_step(0.0, &config.simulation.initial_state());
     Ok((law, seeded))
 }

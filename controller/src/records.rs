@@ -152,7 +152,7 @@ impl TrackingSummary {
             match r.output.gain_source {
                 GainSource::Fallback => fallback += 1,
                 GainSource::None => none += 1,
-                GainSource::Fresh => {}
+                GainSource::Fresh | GainSource::Ahead => {}
             }
             clamped += usize::from(r.output.input_clamped);
             max_u = max_u.max(r.output.u.norm());
@@ -279,7 +279,7 @@ impl TrackingAccumulator {
         match o.gain_source {
             GainSource::Fallback => self.fallback += 1,
             GainSource::None => self.none += 1,
-            GainSource::Fresh => {}
+            GainSource::Fresh | GainSource::Ahead => {}
         }
         self.clamped += usize::from(o.input_clamped);
         self.max_u = self.max_u.max(o.u.norm());

@@ -185,7 +185,14 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
             controller_run = Some(t.controller_run_id);
             report.controller_runs += 1;
         }
-        let out = law.as_mut().expect("built above").update(s.plant_time_s, &State::from_column_slice(&s.z));
+        let law = law.as_mut().expect("built above");
+        let z = State::from_column_slice(&s.z);
+        if s.has(state_flags::HOLD_APPLIED) || s.has(state_flags::SAFE_STATE) {
+            law.command_not_applied();
+        }
+        let out = law.update(s.plant_time_s, &z);
+        // as the controller did once it had sent the recorded command
+        law.after_answer(s.plant_time_s, &z, &shared::model::Input::new(t.u[0], t.u[1]));
         let replayed = [out.u[0], out.u[1]];
         report.compared += 1;
         if crate::deadline::verdict_of(&out) != t.verdict {

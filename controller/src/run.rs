@@ -27,7 +27,7 @@ use shared::timing::{LatencyRecorder, LatencyStats};
 
 use controller::deadline::{verdict_of, DeadlineMisses, DeadlineMonitor};
 use controller::law::ControlLaw;
-use controller::offline::{build_law, LawChoice};
+use controller::offline::{build_law, GainUpdate, LawChoice};
 use controller::assurance::{observation, AssuranceMonitor, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
 use controller::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 
@@ -307,7 +307,9 @@ impl<'a> Session<'a> {
         let lockstep = sample.has(state_flags::LOCKSTEP);
         self.mode = if lockstep { "lockstep" } else { "realtime" };
         if self.budget.is_none() && !lockstep {
-            self.budget = Some(Duration::from_secs_f64(self.config.controller.solve_budget_fraction * self.config.simulation.period_s));
+            let c = &self.config.controller;
+            let fraction = if self.opts.law.gain_update == GainUpdate::Ahead { c.ahead_budget_fraction() } else { c.solve_budget_fraction };
+            self.budget = Some(Duration::from_secs_f64(fraction * self.config.simulation.period_s));
         }
         if let Some(law) = self.law.as_mut() {
             law.set_budget(self.budget);
@@ -489,6 +491,9 @@ impl<'a> Session<'a> {
         self.connect(&sample);
         let law = self.law.as_mut().expect("built at start");
         let z = State::from_column_slice(&sample.z);
+        if sample.has(state_flags::HOLD_APPLIED) || sample.has(state_flags::SAFE_STATE) {
+            law.command_not_applied();
+        }
         let output = law.update(sample.plant_time_s, &z);
         let mut torque = TorqueSample::answering(&sample, self.run_id, [output.u[0], output.u[1]], verdict_of(&output));
         torque.gamma = output.gamma.unwrap_or(f64::NAN);
@@ -556,6 +561,11 @@ impl<'a> Session<'a> {
         if self.answered.is_multiple_of(shared::records::CHECKPOINT_PERIODS) && self.last_checkpoint.is_none_or(|at| at.elapsed() >= CHECKPOINT_MIN_INTERVAL) {
             self.last_checkpoint = Some(Instant::now());
             self.write(None)?;
+        }
+        if matches!(outcome, Handled::Continue) {
+            // gain update ahead solves the next step's problem here, with this answer out
+            let sent = shared::model::Input::new(self.last_u[0], self.last_u[1]);
+            self.law.as_mut().expect("built at start").after_answer(sample.plant_time_s, &z, &sent);
         }
         Ok(outcome)
     }

@@ -64,7 +64,7 @@ pub(crate) fn process_args(cli: &Cli, r: &Resolved<'_>) -> (Vec<String>, Vec<Str
     ctl_args.extend(common);
     ctl_args.extend([
         "--gain-update".into(),
-        match r.gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" }.into(),
+        r.gain_update.name().into(),
         "--plant-timeout-s".into(),
         s(cli.peer_timeout_s),
         "--state-timeout-s".into(),

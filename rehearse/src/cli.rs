@@ -52,7 +52,7 @@ pub(crate) struct Cli {
     #[arg(long, allow_hyphen_values = true, default_value_t = 1.0)]
     pub(crate) inertia_scale: f64,
     /// Controller solve budget in ms (default: none in lockstep; in realtime with
-    /// --gain-update sync controller.solve_budget_fraction x T / time scale, with async 10 T /
+    /// --gain-update sync or ahead controller.solve_budget_fraction x T / time scale, with async 10 T /
     /// time scale but at least 1 s, as the worker's solve is off the critical path).
     #[arg(long, allow_hyphen_values = true)]
     pub(crate) solve_budget_ms: Option<f64>,
@@ -62,7 +62,8 @@ pub(crate) struct Cli {
     /// LMI solver of the controller's online law (default: clarabel).
     #[arg(long, value_parser = choice::<SolverKind>())]
     pub(crate) solver: Option<SolverKind>,
-    /// sync: solve before answering; async: answer at once, solve in a worker thread.
+    /// sync: solve before answering; async: answer at once, solve in a worker thread; ahead:
+    /// after answering, solve for the predicted next state, verify at the next step.
     /// Default: sync in lockstep, async in realtime.
     #[arg(long, value_parser = choice::<GainUpdate>())]
     pub(crate) gain_update: Option<GainUpdate>,

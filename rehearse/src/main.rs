@@ -664,7 +664,8 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
 
 /// The solve budget when `--solve-budget-ms` is not given. Realtime: a synchronous law must
 /// answer within the wall-clock period, so its budget is the configured fraction of
-/// T / time scale; the asynchronous law's solve is off the critical path, so its budget (10 T
+/// T / time scale, solving ahead (`ControllerConfig::ahead_budget_fraction`) 0.7 T more;
+/// the asynchronous law's solve is off the critical path, so its budget (10 T
 /// of wall clock, at least 1 s) only bounds how stale a gain can get, and a loaded machine
 /// still produces gains (their age is reported). Lockstep: no budget.
 fn default_budget_ms(config: &shared::config::Config, realtime: bool, gain_update: GainUpdate, time_scale: f64) -> Option<f64> {
@@ -672,6 +673,7 @@ fn default_budget_ms(config: &shared::config::Config, realtime: bool, gain_updat
     match (realtime, gain_update) {
         (false, _) => None,
         (true, GainUpdate::Sync) => Some(config.controller.solve_budget_fraction * period_ms),
+        (true, GainUpdate::Ahead) => Some(config.controller.ahead_budget_fraction() * period_ms),
         (true, GainUpdate::Async) => Some((10.0 * period_ms).max(1000.0)),
     }
 }
@@ -700,7 +702,7 @@ fn print_banner(b: &Banner<'_>) {
         config.controller.formulation.name(),
         config.controller.vertices.name(),
         cli.solver.map_or("clarabel", |s| s.name()),
-        match b.gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" },
+        b.gain_update.name(),
         cli.mass_scale,
         cli.inertia_scale,
         config.simulation.steps(),
@@ -814,6 +816,9 @@ mod tests {
         assert_eq!(default_budget_ms(&config, false, GainUpdate::Sync, 1.0), None);
         let sync = default_budget_ms(&config, true, GainUpdate::Sync, 100.0).unwrap();
         assert!((sync - config.controller.solve_budget_fraction * period_ms / 100.0).abs() < 1e-12, "{sync}");
+        let ahead = default_budget_ms(&config, true, GainUpdate::Ahead, 100.0).unwrap();
+        assert!((ahead - 1.6 * period_ms / 100.0).abs() < 1e-12, "{ahead}");
+        assert_eq!(default_budget_ms(&config, false, GainUpdate::Ahead, 1.0), None);
         assert_eq!(default_budget_ms(&config, true, GainUpdate::Async, 100.0), Some(1000.0));
         assert_eq!(default_budget_ms(&config, true, GainUpdate::Async, 0.1), Some(10.0 * period_ms / 0.1));
     }

@@ -59,7 +59,7 @@ pub(crate) fn merged(r: &Runs<'_>) -> (Map<String, Value>, Value) {
     summary.insert("inertia_scale".into(), json!(cli.inertia_scale));
     summary.insert("mode".into(), json!(if realtime { "realtime" } else { "lockstep" }));
     summary.insert("time_scale".into(), json!(if realtime { cli.time_scale } else { 1.0 }));
-    summary.insert("gain_update".into(), json!(match gain_update { GainUpdate::Sync => "sync", GainUpdate::Async => "async" }));
+    summary.insert("gain_update".into(), json!(gain_update.name()));
     summary.insert("solve_budget_ms".into(), get(&ctl_sum, "solve_budget_ms"));
     summary.insert("hold".into(), json!(cli.hold));
     summary.insert("prefix".into(), json!(prefix));

@@ -92,6 +92,9 @@ named_choice! {
         Sync = "sync",
         /// Answer at once with the latest gain; a worker thread solves for the newest state.
         Async = "async",
+        /// After each answer, solve the next step's problem for the state the nominal model
+        /// predicts; apply that gain at the next step once it verifies on the measured state.
+        Ahead = "ahead",
     }
 }
 

@@ -338,6 +338,10 @@ pub struct ControllerConfig {
     /// Accept a solution when every LMI block's smallest eigenvalue, divided by
     /// max(1, largest |entry| of the block), is at least -verify_tolerance.
     pub verify_tolerance: f64,
+    /// Gain update `ahead`: the predicted error is scaled by 1 + ahead_margin in the problem
+    /// solved ahead, so that a measured error up to that factor off the prediction (model
+    /// mismatch) still passes the verification on the measured state.
+    pub ahead_margin: f64,
 }
 
 impl Default for ControllerConfig {
@@ -347,7 +351,18 @@ impl Default for ControllerConfig {
             vertices: VertexSet::Independent,
             solve_budget_fraction: 0.9,
             verify_tolerance: 1e-7,
+            ahead_margin: 0.0,
         }
+    }
+}
+
+impl ControllerConfig {
+    /// The default solve budget of gain update `ahead`, as a fraction of T: the solve ahead
+    /// starts right after an answer, so it may use the rest of that period and then the next
+    /// state's own budget; 0.3 T of the period is left for the answer's round trip and the
+    /// wake-ups around it.
+    pub fn ahead_budget_fraction(&self) -> f64 {
+        self.solve_budget_fraction + 0.7
     }
 }
 
@@ -553,6 +568,9 @@ impl Config {
                 "controller.verify_tolerance",
                 format!("{} must be in (0, 1e-2)", c.verify_tolerance),
             ));
+        }
+        if !(c.ahead_margin >= 0.0 && c.ahead_margin <= 1.0) {
+            return Err(ConfigError::new("controller.ahead_margin", format!("{} must be in [0, 1]", c.ahead_margin)));
         }
 
         let sf = &self.safety;
@@ -881,6 +899,9 @@ mod tests {
         let q1_asym = "[weights]\nq1 = [[1,0.5,0,0,0],[0,1,0,0,0],[0,0,1,0,0],[0,0,0,1,0],[0,0,0,0,1]]";
         assert_eq!(err(q1_asym).field, "weights.q1");
         assert!(err("[simulation]\ncases = []").field.starts_with("simulation.cases"));
+        for margin in ["-0.01", "1.5", "nan"] {
+            assert_eq!(err(&format!("[controller]\nahead_margin = {margin}")).field, "controller.ahead_margin", "{margin}");
+        }
         // positive, but not one step long: no run at all
         for tiny in ["5e-324", "1e-12"] {
             let e = err(&format!("[simulation]\nduration_s = {tiny}"));

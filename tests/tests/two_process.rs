@@ -38,6 +38,12 @@ fn offline_ipm() -> &'static Reference {
     REF.get_or_init(|| offline_with(&["--solver", "ipm"]))
 }
 
+/// The same with the IPM solving ahead (`--gain-update ahead`).
+fn offline_ahead() -> &'static Reference {
+    static REF: OnceLock<Reference> = OnceLock::new();
+    REF.get_or_init(|| offline_with(&["--solver", "ipm", "--gain-update", "ahead"]))
+}
+
 fn offline_with(args: &[&str]) -> Reference {
     let dir = TempDir::new("offline");
     let mut c = command("controller");
@@ -186,6 +192,27 @@ fn lockstep_trajectory_equals_the_offline_simulation() {
     let hot = &s["plant_hot_path"];
     assert!(hot["publishes"].as_u64().unwrap() > 0);
     assert_eq!(hot["allocations"], hot["publishes"], "{hot}");
+}
+
+#[test]
+fn lockstep_solving_ahead_equals_the_offline_simulation() {
+    // the law solves after each answer; lockstep runs the same calls in the same order
+    let reference = offline_ahead();
+    let dir = TempDir::new("lockstep-ahead");
+    let (mut c, prefix) = rehearse(&dir, &["--solver", "ipm", "--gain-update", "ahead", "--duration", "3", "--no-plots"]);
+    c.args(CASE);
+    expect_success("rehearse", &run("rehearse", c));
+    let steps = 30;
+    check_lockstep_against(reference, dir.path(), &prefix, steps);
+    // both of the law's paths were taken (the 1.25 x plant is mispredicted now and then), and
+    // in the same steps as off line
+    let (traj, offline) = (Csv::read(&dir.join("trajectory.csv")), &reference.trajectory);
+    let gains = |csv: &Csv| csv.rows.iter().take(steps).map(|r| r[csv.col("gain")].clone()).collect::<Vec<_>>();
+    let lockstep = gains(&traj);
+    assert_eq!(lockstep, gains(offline));
+    assert!(lockstep.iter().any(|g| g == "ahead") && lockstep.iter().any(|g| g == "fresh"), "{lockstep:?}");
+    let s = read_json(&dir.join("summary.json"));
+    assert_eq!(s["gain_update"], "ahead");
 }
 
 /// `file` is HdrHistogram's percentile table of the timing entry `stats`: it counts every
