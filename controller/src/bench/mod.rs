@@ -256,6 +256,10 @@ pub struct BenchReport {
     pub online_solve_us: Vec<SolveFigures>,
     pub solver_ratios: Vec<Ratio>,
     pub offline_step_us: Option<LatencyStats>,
+    /// `--gain-update ahead` with the ipm: the answer's path of a step (the measured problem,
+    /// the check of the solution made ahead, the command), on the same states in order, and
+    /// how many of them applied the solution made ahead (None without the ipm).
+    pub ahead_step_us: Option<AheadStep>,
     /// `assurance::AssuranceMonitor::observe` on the same states (certificates of the ipm law).
     pub assurance_step_us: LatencyStats,
     pub allocations_per_step: Allocations,
@@ -275,6 +279,35 @@ fn machine() -> String {
         .unwrap_or_else(|| "unknown CPU".into());
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
     format!("{cpu}, {} CPUs, Linux {}", std::thread::available_parallelism().map_or(0, |n| n.get()), kernel.trim())
+}
+
+#[derive(Serialize)]
+pub struct AheadStep {
+    pub step_us: LatencyStats,
+    /// Steps whose gain was the solution made ahead (`GainSource::Ahead`).
+    pub applied: u64,
+}
+
+/// Times `ControlLaw::update` of the ahead law along the closed loop (five passes, each from
+/// the start); the solve after each answer is not timed. The states come from the nominal
+/// closed loop, so the predictions are exact and every step should apply its solution.
+fn ahead_step(config: &Config, spec: ModelSpec, states: &[(f64, State)]) -> AheadStep {
+    let mut rec = LatencyRecorder::new(0);
+    let mut applied = 0;
+    for _ in 0..5 {
+        let mut law = RhcController::new(config, spec, make_solver(SolverKind::Ipm), None).solving_ahead(config);
+        if let Some((t, z)) = states.first() {
+            law.before_first_step(*t, z);
+        }
+        for (t, z) in states {
+            let start = Instant::now();
+            let out = std::hint::black_box(ControlLaw::update(&mut law, *t, z));
+            rec.record_ns(start.elapsed().as_nanos() as u64);
+            applied += u64::from(out.gain_source == controller::law::GainSource::Ahead);
+            law.after_answer(*t, z, &out.u);
+        }
+    }
+    AheadStep { step_us: rec.stats(), applied }
 }
 
 /// The paper's default problem (the reference-frame model, independent vertices: 4 vertices),
@@ -696,6 +729,12 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         }
         Some(rec.stats())
     });
+    let ahead_step_us = if with_ipm {
+        say(format_args!("ahead step (ipm) on the same states"))?;
+        Some(ahead_step(config, paper, &states))
+    } else {
+        None
+    };
     say(format_args!("assurance monitor step on the same states"))?;
     let observations = assurance_observations(config, paper, &states);
     let mut assurance = controller::assurance::AssuranceMonitor::new(config);
@@ -742,6 +781,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
         online_solve_us: online,
         solver_ratios: ratios,
         offline_step_us,
+        ahead_step_us,
         assurance_step_us,
         allocations_per_step: allocations,
         round_trip_us: round_trips,
@@ -801,6 +841,10 @@ pub fn table_text(r: &BenchReport) -> String {
     ipm_tables(&mut s, r);
     if let Some(o) = &r.offline_step_us {
         let _ = writeln!(s, "\noffline-table step (us): n {} p50 {:.3} p99 {:.3} max {:.3}", o.n, o.p50, o.p99, o.max);
+    }
+    if let Some(a) = &r.ahead_step_us {
+        let o = &a.step_us;
+        let _ = writeln!(s, "ahead step, the answer's path (us): n {} p50 {:.3} p99 {:.3} max {:.3}; the solution made ahead applied at {} of {} steps", o.n, o.p50, o.p99, o.max, a.applied, o.n);
     }
     let m = &r.assurance_step_us;
     let _ = writeln!(s, "\nassurance monitor step (us): n {} p50 {:.3} p99 {:.3} max {:.3}", m.n, m.p50, m.p99, m.max);
