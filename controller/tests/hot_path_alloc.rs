@@ -108,6 +108,32 @@ fn the_online_ipm_law_allocates_nothing_per_step() {
     assert_eq!(fresh, 65);
 }
 
+/// The same with the solve made after each answer (`--gain-update ahead`): the prediction,
+/// the solve ahead and the check at the step allocate nothing either.
+#[test]
+fn the_ahead_ipm_law_allocates_nothing_per_step() {
+    lmi::blas::single_threaded();
+    let config = Config::default();
+    let gains = config.nominal().gains();
+    let spec = model_spec(&config, Formulation::ReferenceFrame, VertexSet::Independent);
+    let mut law = RhcController::new(&config, spec, make_solver(SolverKind::Ipm), None).solving_ahead(&config);
+    let mut z = config.simulation.initial_state();
+    law.before_first_step(0.0, &z);
+    let mut k = 0usize;
+    let mut ahead = 0usize;
+    let mut step = || {
+        let t = k as f64 * config.simulation.period_s;
+        let out = law.update(t, &z);
+        ahead += usize::from(out.gain_source == controller::law::GainSource::Ahead);
+        law.after_answer(t, &z, &out.u);
+        z = integrate_zoh(&gains, &z, &out.u, config.simulation.period_s, config.simulation.rk4_substeps);
+        k += 1;
+    };
+    assert_eq!(allocations(5, 60, &mut step), 0, "ahead law, ipm");
+    // every step applied the solution made ahead (the nominal model predicts exactly)
+    assert_eq!(ahead, 65);
+}
+
 #[test]
 fn receiving_allocates_nothing_and_publishing_once() {
     let prefix = format!("alloc{}x{}", std::process::id(), shared::contract::mono_now_ns() % 1_000_000_000);
