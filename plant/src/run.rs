@@ -72,6 +72,12 @@ pub const WARMUP_STEPS: u64 = 10;
 /// even when its controller hangs (the row is `final_missing` then).
 const FINAL_WAIT_ON_STOP: Duration = Duration::from_millis(500);
 
+/// The least time from the controller's appearance to the first realtime period. A controller
+/// is present as soon as its ports exist, before it has claimed its outputs and set up its
+/// loop (milliseconds): with a 1 ms period its first state was superseded by the second before
+/// it looked, and the first answer came late.
+const FIRST_PERIOD_AFTER_NS: u64 = 50_000_000;
+
 /// Default lockstep watchdog floor: a healthy but slow solve (clarabel p99 ~0.2 s, more on a
 /// loaded machine) must not be mistaken for a fault.
 pub const LOCKSTEP_WATCHDOG_FLOOR: Duration = Duration::from_secs(2);
@@ -730,9 +736,10 @@ pub fn run(
                 }
             }
             Mode::Realtime => {
-                // first period one period from now, so set-up costs do not count as jitter;
-                // the schedule counts periods from the first sample served
-                let sched = Schedule::new(mono_now_ns() + period_wall_ns, lp.plant.period_s(), opts.time_scale);
+                // first period one period from now (at least FIRST_PERIOD_AFTER_NS), so set-up
+                // costs do not count as jitter; the schedule counts periods from the first
+                // sample served
+                let sched = Schedule::new(mono_now_ns() + period_wall_ns.max(FIRST_PERIOD_AFTER_NS), lp.plant.period_s(), opts.time_scale);
                 let m = opts.margin_ns.unwrap_or_else(|| default_margin_ns(sched.period_ns()));
                 margin = Some(m);
                 let mut prev_wake: Option<u64> = None;
