@@ -102,7 +102,8 @@ def main(argv=None):
         if not link.wait_for_controller(a.controller_timeout_s):
             print("python_plant: no controller", file=sys.stderr)
             return 3
-        t0 = mono_now_ns() + period_ns
+        # a present controller may still be setting up its loop (contract.md, 4.3)
+        t0 = mono_now_ns() + max(period_ns, 50_000_000)
         k = 0
         while k <= steps:
             final = k == steps
