@@ -16,7 +16,7 @@ use shared::reference::{Reference, ReferencePoint};
 
 use lmi::formulation::{empty_problem, fill_problem, model_error, structural_infeasibility, world_error, ModelSpec};
 use lmi::problem::{accepts, sym_sqrt, ProblemData};
-use lmi::solver::{solve_and_verify, LmiSolver, SolveOutcome, SolveStatus};
+use lmi::solver::{solve_and_verify, LmiSolver, RawStatus, SolveOutcome, SolveStatus};
 
 /// What a step's accepted solve certifies: the ellipsoid e' Q^-1 e <= 1 and V = gamma e' Q^-1 e
 /// (checked on line by [`crate::assurance`]).
@@ -174,6 +174,9 @@ struct Ahead {
     /// The predicted state's error is scaled by 1 + margin in the problem solved ahead, so
     /// that a measured error up to that factor larger still lies in the solution's ellipsoid.
     margin: f64,
+    /// The part of the budget a solve at the step may take: the synchronous law's budget over
+    /// the solve ahead's (0.9 T of 1.6 T by default).
+    at_step_share: f64,
     rk4_substeps: u32,
     /// The predicted problem (kept to stay allocation-free).
     data: ProblemData,
@@ -212,16 +215,17 @@ impl RhcController {
     /// step, with the solve off the answer's critical path (a solution made for an earlier
     /// step whose state the loop skipped is judged the same way). A step without one (after a
     /// rejected sample, or the first of a controller joining a running plant) and one whose
-    /// solution fails on the measured state solves at once, as the synchronous law, unless
-    /// the plant did not apply the command the prediction assumed
-    /// ([`ControlLaw::command_not_applied`]: the step then answers with the last accepted
-    /// gain); a step whose solve ahead ran out of budget or failed answers with the last
-    /// accepted gain, as a synchronous miss does.
+    /// solution fails on the measured state solves at once, as the synchronous law, within
+    /// the synchronous law's share of the budget, unless the plant did not apply the command
+    /// the prediction assumed ([`ControlLaw::command_not_applied`]) and the law has a gain of
+    /// its own: the step then answers with it; a step whose solve ahead ran out of budget or
+    /// failed answers with the last accepted gain, as a synchronous miss does.
     /// The first step's problem is solved before the run for the configured initial state
     /// ([`ControlLaw::before_first_step`]).
     pub fn solving_ahead(mut self, config: &Config) -> RhcController {
         self.ahead = Some(Ahead {
             margin: config.controller.ahead_margin,
+            at_step_share: config.controller.solve_budget_fraction / config.controller.ahead_budget_fraction(),
             rk4_substeps: config.simulation.rk4_substeps,
             data: empty_problem(&self.spec),
             prepared: None,
@@ -262,16 +266,20 @@ impl RhcController {
         let u_d = reference.feed_forward(&self.nominal);
         let u_d_norm = u_d.norm();
         fill_problem(&self.spec, z, &reference, u_d_norm, &mut self.data);
+        // The plant held an earlier command: the loop is late already, and a solve now would
+        // make this answer late too. Once this law has a gain of its own (not the start-up
+        // gain, made for z(0)), such a step answers with it at once and the next one is solved
+        // ahead again.
         let void = self.ahead.as_mut().is_some_and(|a| std::mem::take(&mut a.void));
+        let late = void && self.certificate.is_some();
         let (outcome, fresh) = match self.take_prepared(t) {
             Some(prepared) => match self.checked_on_this_step(prepared) {
                 Ok(checked) => (checked, GainSource::Ahead),
-                // the plant held an earlier command: the loop is late already, and a solve
-                // now would make this answer late too; no solution, so the last accepted gain
-                // answers, and the next step is solved ahead again
-                Err(refuted) if void => (refuted, GainSource::Fallback),
+                Err(refuted) if late => (refuted, GainSource::Fallback),
                 Err(_) => (self.solve_now(), GainSource::Fresh),
             },
+            // no solution to check and no time to solve: as a solve the budget cut
+            None if late => (SolveOutcome { status: SolveStatus::BudgetExceeded, raw: RawStatus::MaxTime, accepted: None, verification: None, iterations: 0, solve_time: Duration::ZERO }, GainSource::Fallback),
             None => (self.solve_now(), GainSource::Fresh),
         };
         let (gain, source, gamma) = match outcome.accepted {
@@ -303,15 +311,24 @@ impl RhcController {
     }
 
     fn solve_now(&mut self) -> SolveOutcome {
-        solve_and_verify(self.solver.as_mut(), &self.data, self.budget, self.verify_tolerance)
+        // solving ahead, a solve at the step is on the answer's path: the synchronous law's
+        // share of the budget
+        let budget = match &self.ahead {
+            Some(a) => self.budget.map(|b| b.mul_f64(a.at_step_share)),
+            None => self.budget,
+        };
+        solve_and_verify(self.solver.as_mut(), &self.data, budget, self.verify_tolerance)
     }
 
-    /// The solve made ahead for the step at time t (taken: used once), or one made for an
-    /// earlier step that produced a solution: when the loop skipped that step's state, its
-    /// solution may still pass on this step's problem, which alone decides.
+    /// The solve made ahead for the step at time t (taken: used once), or the one made for the
+    /// step before if it produced a solution: when the loop skipped that step's state, its
+    /// solution may still pass on this step's problem, which alone decides. Anything older
+    /// (the first step's problem, for a controller that joins a running plant) is not used.
     fn take_prepared(&mut self, t: f64) -> Option<SolveOutcome> {
         let (at, outcome) = self.ahead.as_mut()?.prepared.take()?;
-        (at == t || outcome.accepted.is_some()).then_some(outcome)
+        let period = self.spec.period_s;
+        let step_before = outcome.accepted.is_some() && (t - period - at).abs() < 0.5 * period;
+        (at == t || step_before).then_some(outcome)
     }
 
     /// A solve made ahead, judged on this step's problem (in `self.data`): Ok with its

@@ -17,7 +17,7 @@ use std::time::Duration;
 use recorder::{ReadError, Recording};
 use serde::Serialize;
 use shared::config::Config;
-use shared::contract::{state_flags, verdict, TorqueSample};
+use shared::contract::{state_flags, torque_flags, verdict, TorqueSample};
 use shared::model::State;
 
 use crate::law::ControlLaw;
@@ -191,8 +191,11 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
             law.command_not_applied();
         }
         let out = law.update(s.plant_time_s, &z);
-        // as the controller did once it had sent the recorded command
-        law.after_answer(s.plant_time_s, &z, &shared::model::Input::new(t.u[0], t.u[1]));
+        // as the controller did once it had answered: with its law's command, or with the
+        // safe command it sent instead (a torque fault injected after that is not what the
+        // controller meant, and a replayed law's command is what it would have predicted with)
+        let sent = if t.flags & torque_flags::SAFE_COMMAND != 0 { shared::model::Input::new(t.u[0], t.u[1]) } else { out.u };
+        law.after_answer(s.plant_time_s, &z, &sent);
         let replayed = [out.u[0], out.u[1]];
         report.compared += 1;
         if crate::deadline::verdict_of(&out) != t.verdict {

@@ -6,6 +6,7 @@ use controller::offline::{make_solver, simulate_case, SolverKind};
 use controller::records::StepRecord;
 use lmi::solver::SolveStatus;
 use shared::config::{Config, PlantCase};
+use shared::model::Input;
 
 fn law(config: &Config, ahead: bool) -> RhcController {
     let spec = model_spec(config, config.controller.formulation, config.controller.vertices);
@@ -170,4 +171,63 @@ fn a_solve_ahead_cut_by_its_budget_answers_with_the_last_gain_as_a_synchronous_m
         law.after_answer(t, &z, &out.u);
         z = shared::model::integrate_zoh(&config.nominal().gains(), &z, &out.u, sim.period_s, sim.rk4_substeps);
     }
+}
+
+#[test]
+fn a_controller_joining_a_held_plant_solves_its_first_step_instead_of_using_the_start_up_gain() {
+    // A restarted controller's law has only the start-up gain (made for z(0)) and the problem
+    // solved ahead for z(0); the plant, in its safe state since the crash, flags the sample.
+    let config = Config::default();
+    let sim = &config.simulation;
+    let mut z = sim.initial_state();
+    let truth = config.nominal().gains();
+    let mut first = law(&config, true);
+    first.before_first_step(0.0, &z);
+    let mut t = 0.0;
+    for k in 0..50u64 {
+        t = k as f64 * sim.period_s;
+        let out = first.update(t, &z);
+        first.after_answer(t, &z, &out.u);
+        z = shared::model::integrate_zoh(&truth, &z, &out.u, sim.period_s, sim.rk4_substeps);
+    }
+    let mut restarted = law(&config, true);
+    restarted.before_first_step(0.0, &sim.initial_state());
+    restarted.command_not_applied();
+    let out = restarted.update(t + sim.period_s, &z);
+    assert_eq!((out.gain_source, out.status), (GainSource::Fresh, SolveStatus::Solved));
+}
+
+#[test]
+fn a_late_step_with_no_solution_to_check_answers_at_once_when_the_law_has_a_gain() {
+    let config = Config::default();
+    let sim = &config.simulation;
+    let truth = config.nominal().gains();
+    let run_to = |law: &mut RhcController, steps: u64| {
+        let mut z = sim.initial_state();
+        law.before_first_step(0.0, &z);
+        for k in 0..steps {
+            let t = k as f64 * sim.period_s;
+            if k + 1 == steps {
+                // the solve ahead for the next step is cut: it leaves no solution
+                law.set_budget(Some(std::time::Duration::from_micros(1)));
+            }
+            let out = law.update(t, &z);
+            law.after_answer(t, &z, &out.u);
+            z = shared::model::integrate_zoh(&truth, &z, &out.u, sim.period_s, sim.rk4_substeps);
+        }
+        law.set_budget(None);
+        // the loop skipped state `steps`: the next it sees is steps + 1
+        shared::model::integrate_zoh(&truth, &z, &Input::zeros(), sim.period_s, sim.rk4_substeps)
+    };
+    let t = 21.0 * sim.period_s;
+    let mut held = law(&config, true);
+    let z = run_to(&mut held, 20);
+    held.command_not_applied();
+    let out = held.update(t, &z);
+    assert_eq!((out.gain_source, out.status, out.solve_time), (GainSource::Fallback, SolveStatus::BudgetExceeded, std::time::Duration::ZERO));
+    // the same step without the hold said solves at once
+    let mut not_held = law(&config, true);
+    let z = run_to(&mut not_held, 20);
+    let out = not_held.update(t, &z);
+    assert_eq!((out.gain_source, out.status), (GainSource::Fresh, SolveStatus::Solved));
 }
