@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use controller::law::{model_spec, ControlLaw, RhcController};
+use controller::law::{model_spec, ControlLaw, GainSource, RhcController};
 use controller::offline::{make_solver, SolverKind};
 use controller::records::{write_row, StepRecord, TrackingAccumulator};
 use controller::deadline::DeadlineMonitor;
@@ -84,26 +84,37 @@ fn hot_path_pieces_allocate_nothing_after_warm_up() {
     );
 }
 
-/// The online law with the structure-exploiting IPM: solve, verification (static-size blocks)
-/// and the output stage allocate nothing per step, on the closed loop of the paper's scenario.
-#[test]
-fn the_online_ipm_law_allocates_nothing_per_step() {
+/// Allocations over 60 closed-loop steps of the paper's scenario (after 5 of warm-up) with
+/// the IPM, and how many of the 65 steps applied a gain solved for them (a fresh solve, or
+/// with `ahead` the solution made ahead).
+fn closed_loop_allocations(ahead: bool) -> (u64, usize) {
     lmi::blas::single_threaded();
     let config = Config::default();
     let gains = config.nominal().gains();
     let spec = model_spec(&config, Formulation::ReferenceFrame, VertexSet::Independent);
-    let mut law = RhcController::new(&config, spec, make_solver(SolverKind::Ipm), None);
+    let law = RhcController::new(&config, spec, make_solver(SolverKind::Ipm), None);
+    let mut law = if ahead { law.solving_ahead(&config) } else { law };
     let mut z = config.simulation.initial_state();
-    let mut k = 0usize;
-    let mut fresh = 0usize;
+    law.before_first_step(0.0, &z);
+    let expected = if ahead { GainSource::Ahead } else { GainSource::Fresh };
+    let (mut k, mut solved) = (0usize, 0usize);
     let mut step = || {
         let t = k as f64 * config.simulation.period_s;
         let out = law.update(t, &z);
-        fresh += usize::from(out.gamma.is_some());
+        solved += usize::from(out.gain_source == expected && out.gamma.is_some());
+        law.after_answer(t, &z, &out.u);
         z = integrate_zoh(&gains, &z, &out.u, config.simulation.period_s, config.simulation.rk4_substeps);
         k += 1;
     };
-    assert_eq!(allocations(5, 60, &mut step), 0, "online law, ipm");
+    (allocations(5, 60, &mut step), solved)
+}
+
+/// The online law with the structure-exploiting IPM: solve, verification (static-size blocks)
+/// and the output stage allocate nothing per step, on the closed loop of the paper's scenario.
+#[test]
+fn the_online_ipm_law_allocates_nothing_per_step() {
+    let (allocated, fresh) = closed_loop_allocations(false);
+    assert_eq!(allocated, 0, "online law, ipm");
     // the steps counted were real solves, not fallbacks
     assert_eq!(fresh, 65);
 }
@@ -112,24 +123,8 @@ fn the_online_ipm_law_allocates_nothing_per_step() {
 /// the solve ahead and the check at the step allocate nothing either.
 #[test]
 fn the_ahead_ipm_law_allocates_nothing_per_step() {
-    lmi::blas::single_threaded();
-    let config = Config::default();
-    let gains = config.nominal().gains();
-    let spec = model_spec(&config, Formulation::ReferenceFrame, VertexSet::Independent);
-    let mut law = RhcController::new(&config, spec, make_solver(SolverKind::Ipm), None).solving_ahead(&config);
-    let mut z = config.simulation.initial_state();
-    law.before_first_step(0.0, &z);
-    let mut k = 0usize;
-    let mut ahead = 0usize;
-    let mut step = || {
-        let t = k as f64 * config.simulation.period_s;
-        let out = law.update(t, &z);
-        ahead += usize::from(out.gain_source == controller::law::GainSource::Ahead);
-        law.after_answer(t, &z, &out.u);
-        z = integrate_zoh(&gains, &z, &out.u, config.simulation.period_s, config.simulation.rk4_substeps);
-        k += 1;
-    };
-    assert_eq!(allocations(5, 60, &mut step), 0, "ahead law, ipm");
+    let (allocated, ahead) = closed_loop_allocations(true);
+    assert_eq!(allocated, 0, "ahead law, ipm");
     // every step applied the solution made ahead (the nominal model predicts exactly)
     assert_eq!(ahead, 65);
 }
