@@ -740,6 +740,9 @@ pub fn run(
                 // costs do not count as jitter; the schedule counts periods from the first
                 // sample served
                 let sched = Schedule::new(mono_now_ns() + period_wall_ns.max(FIRST_PERIOD_AFTER_NS), lp.plant.period_s(), opts.time_scale);
+                // detection times before the first valid torque count from one period before
+                // the first state, not from the start-up allowance
+                lp.last_valid_ns = sched.start(0).saturating_sub(period_wall_ns);
                 let m = opts.margin_ns.unwrap_or_else(|| default_margin_ns(sched.period_ns()));
                 margin = Some(m);
                 let mut prev_wake: Option<u64> = None;
