@@ -272,7 +272,8 @@ impl RhcController {
         // ahead again.
         let void = self.ahead.as_mut().is_some_and(|a| std::mem::take(&mut a.void));
         let late = void && self.certificate.is_some();
-        let (outcome, fresh) = match self.take_prepared(t) {
+        // the gain's source if the outcome carries a solution (without one: fallback or none)
+        let (outcome, solved_as) = match self.take_prepared(t) {
             Some(prepared) => match self.checked_on_this_step(prepared) {
                 Ok(checked) => (checked, GainSource::Ahead),
                 Err(refuted) if late => (refuted, GainSource::Fallback),
@@ -286,7 +287,7 @@ impl RhcController {
             Some((solution, f)) => {
                 self.last_gain = Some(f);
                 self.certificate = Some(Certificate { q: solution.q, gamma: solution.gamma });
-                (Some(f), fresh, Some(solution.gamma))
+                (Some(f), solved_as, Some(solution.gamma))
             }
             None => match self.last_gain {
                 Some(f) => (Some(f), GainSource::Fallback, None),

@@ -695,14 +695,17 @@ struct Banner<'a> {
 /// The opening lines: mode, law, scenario and prefix; the two hosts; the injected fault.
 fn print_banner(b: &Banner<'_>) {
     let (cli, config, realtime) = (b.cli, b.config, b.realtime);
+    // the table law has neither a solver nor a gain update
+    let law = match cli.law {
+        Some(shared::choice::LawKind::OfflineTable) => "offline-table".to_string(),
+        _ => format!("{} / {}", cli.solver.map_or("clarabel", |s| s.name()), b.gain_update.name()),
+    };
     say(format_args!(
-        "rehearse: {} mode{}, {} / {} / {} / {}, mass x{} inertia x{}, {} steps of {} s, prefix {}\n",
+        "rehearse: {} mode{}, {} / {} / {law}, mass x{} inertia x{}, {} steps of {} s, prefix {}\n",
         if realtime { "realtime" } else { "lockstep" },
         if realtime { format!(" at time scale {}", cli.time_scale) } else { String::new() },
         config.controller.formulation.name(),
         config.controller.vertices.name(),
-        cli.solver.map_or("clarabel", |s| s.name()),
-        b.gain_update.name(),
         cli.mass_scale,
         cli.inertia_scale,
         config.simulation.steps(),
