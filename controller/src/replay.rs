@@ -187,7 +187,7 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
         }
         let law = law.as_mut().expect("built above");
         let z = State::from_column_slice(&s.z);
-        if s.has(state_flags::HOLD_APPLIED) || s.has(state_flags::SAFE_STATE) {
+        if !s.previous_answer_applied() {
             law.command_not_applied();
         }
         let out = law.update(s.plant_time_s, &z);

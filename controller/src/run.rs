@@ -491,7 +491,7 @@ impl<'a> Session<'a> {
         self.connect(&sample);
         let law = self.law.as_mut().expect("built at start");
         let z = State::from_column_slice(&sample.z);
-        if sample.has(state_flags::HOLD_APPLIED) || sample.has(state_flags::SAFE_STATE) {
+        if !sample.previous_answer_applied() {
             law.command_not_applied();
         }
         let output = law.update(sample.plant_time_s, &z);
@@ -505,7 +505,7 @@ impl<'a> Session<'a> {
         let z_d = law.reference_at(sample.plant_time_s).z;
         // The transition to this sample is the law's input over one whole period unless the
         // plant held, was in its safe state, or the previous answer was not the law's.
-        let applied = self.last_answer_from_law && !sample.has(state_flags::HOLD_APPLIED) && !sample.has(state_flags::SAFE_STATE);
+        let applied = self.last_answer_from_law && sample.previous_answer_applied();
         let obs = observation(self.opts.law.formulation, sample.seq, &z, &z_d, &output, law.certificate(), applied);
         let assurance = self.assurance.observe(sample.plant_time_s, &obs);
         let gain_age_steps = law.gain_age_steps();

@@ -382,6 +382,12 @@ impl StateSample {
         self.flags & flag == flag
     }
 
+    /// The plant applied the previous answer over the period before this sample: it neither
+    /// held an earlier command (`HOLD_APPLIED`) nor was in its safe state (`SAFE_STATE`).
+    pub fn previous_answer_applied(&self) -> bool {
+        !self.has(state_flags::HOLD_APPLIED) && !self.has(state_flags::SAFE_STATE)
+    }
+
     /// True when `plant_time_s` and every component of `z` are finite.
     pub fn is_finite(&self) -> bool {
         self.plant_time_s.is_finite() && self.z.iter().all(|v| v.is_finite())
