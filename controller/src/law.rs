@@ -10,6 +10,7 @@
 use std::time::Duration;
 
 use nalgebra::{Matrix2, Matrix2x5, Matrix5, Vector5};
+use shared::choice::GainUpdate;
 use shared::config::{Config, Formulation, VertexSet};
 use shared::model::{integrate_zoh, Input, State};
 use shared::reference::{Reference, ReferencePoint};
@@ -225,7 +226,7 @@ impl RhcController {
     pub fn solving_ahead(mut self, config: &Config) -> RhcController {
         self.ahead = Some(Ahead {
             margin: config.controller.ahead_margin,
-            at_step_share: config.controller.solve_budget_fraction / config.controller.ahead_budget_fraction(),
+            at_step_share: config.controller.budget_fraction(GainUpdate::Sync) / config.controller.budget_fraction(GainUpdate::Ahead),
             rk4_substeps: config.simulation.rk4_substeps,
             data: empty_problem(&self.spec),
             prepared: None,

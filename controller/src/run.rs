@@ -27,7 +27,7 @@ use shared::timing::{LatencyRecorder, LatencyStats};
 
 use controller::deadline::{verdict_of, DeadlineMisses, DeadlineMonitor};
 use controller::law::ControlLaw;
-use controller::offline::{build_law, GainUpdate, LawChoice};
+use controller::offline::{build_law, LawChoice};
 use controller::assurance::{observation, AssuranceMonitor, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
 use controller::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 
@@ -307,8 +307,7 @@ impl<'a> Session<'a> {
         let lockstep = sample.has(state_flags::LOCKSTEP);
         self.mode = if lockstep { "lockstep" } else { "realtime" };
         if self.budget.is_none() && !lockstep {
-            let c = &self.config.controller;
-            let fraction = if self.opts.law.gain_update == GainUpdate::Ahead { c.ahead_budget_fraction() } else { c.solve_budget_fraction };
+            let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
             self.budget = Some(Duration::from_secs_f64(fraction * self.config.simulation.period_s));
         }
         if let Some(law) = self.law.as_mut() {

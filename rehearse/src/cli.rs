@@ -184,6 +184,12 @@ impl Cli {
         self.gain_update.unwrap_or(if self.realtime() { GainUpdate::Async } else { GainUpdate::Sync })
     }
 
+    /// The online law's solver and gain update (with their defaults), or None for the table
+    /// law, which has neither.
+    pub(crate) fn online_law(&self) -> Option<(SolverKind, GainUpdate)> {
+        (self.law != Some(LawKind::OfflineTable)).then(|| (self.solver.unwrap_or(SolverKind::Clarabel), self.gain_update()))
+    }
+
     pub(crate) fn realtime(&self) -> bool {
         match self.mode {
             Some(m) => m == Mode::Realtime,

@@ -384,7 +384,6 @@ impl<'a> SetUp<'a> {
             cli: self.cli,
             config: &self.config,
             realtime: self.realtime,
-            gain_update: self.gain_update,
             prefix: &self.prefix,
             plant_prefix: &self.plant_prefix,
             ctl_prefix: &self.ctl_prefix,
@@ -664,7 +663,7 @@ fn merge_and_report(s: &SetUp<'_>, ran: Ran) -> Result<u8, Fail> {
 
 /// The solve budget when `--solve-budget-ms` is not given. Realtime: a synchronous law must
 /// answer within the wall-clock period, so its budget is the configured fraction of
-/// T / time scale, solving ahead (`ControllerConfig::ahead_budget_fraction`) 0.7 T more;
+/// T / time scale, solving ahead 0.7 T more (`ControllerConfig::budget_fraction`);
 /// the asynchronous law's solve is off the critical path, so its budget (10 T
 /// of wall clock, at least 1 s) only bounds how stale a gain can get, and a loaded machine
 /// still produces gains (their age is reported). Lockstep: no budget.
@@ -672,8 +671,7 @@ fn default_budget_ms(config: &shared::config::Config, realtime: bool, gain_updat
     let period_ms = config.simulation.period_s / time_scale * 1e3;
     match (realtime, gain_update) {
         (false, _) => None,
-        (true, GainUpdate::Sync) => Some(config.controller.solve_budget_fraction * period_ms),
-        (true, GainUpdate::Ahead) => Some(config.controller.ahead_budget_fraction() * period_ms),
+        (true, GainUpdate::Sync | GainUpdate::Ahead) => Some(config.controller.budget_fraction(gain_update) * period_ms),
         (true, GainUpdate::Async) => Some((10.0 * period_ms).max(1000.0)),
     }
 }
@@ -683,7 +681,6 @@ struct Banner<'a> {
     cli: &'a Cli,
     config: &'a shared::config::Config,
     realtime: bool,
-    gain_update: GainUpdate,
     prefix: &'a str,
     plant_prefix: &'a str,
     ctl_prefix: &'a str,
@@ -695,10 +692,9 @@ struct Banner<'a> {
 /// The opening lines: mode, law, scenario and prefix; the two hosts; the injected fault.
 fn print_banner(b: &Banner<'_>) {
     let (cli, config, realtime) = (b.cli, b.config, b.realtime);
-    // the table law has neither a solver nor a gain update
-    let law = match cli.law {
-        Some(shared::choice::LawKind::OfflineTable) => "offline-table".to_string(),
-        _ => format!("{} / {}", cli.solver.map_or("clarabel", |s| s.name()), b.gain_update.name()),
+    let law = match cli.online_law() {
+        Some((solver, gain_update)) => format!("{} / {}", solver.name(), gain_update.name()),
+        None => "offline-table".to_string(),
     };
     say(format_args!(
         "rehearse: {} mode{}, {} / {} / {law}, mass x{} inertia x{}, {} steps of {} s, prefix {}\n",

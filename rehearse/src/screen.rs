@@ -243,9 +243,9 @@ fn outputs_lines(screen: &mut String, i: &Inputs<'_>) {
     say!(screen, "  outputs      {}/summary.json, timing.json, trajectory.csv, report.md, *.hist.txt, *.hgrm{figures}; plant/ and controller/ hold each process's own", i.out.display());
     if let Some(r) = i.recording {
         // the options that built the law, so that the replay builds the same one
-        let law = match i.cli.law {
-            Some(shared::choice::LawKind::OfflineTable) => " --law offline-table".to_string(),
-            _ => format!(" --solver {} --gain-update {}", i.cli.solver.map_or("clarabel", |s| s.name()), i.cli.gain_update().name()),
+        let law = match i.cli.online_law() {
+            Some((solver, gain_update)) => format!(" --solver {} --gain-update {}", solver.name(), gain_update.name()),
+            None => " --law offline-table".to_string(),
         };
         say!(screen, "  recording    {} (recorder exit {}); replay: controller replay {} --config {}{law}", r["file"].as_str().unwrap_or(""), r["exit"], r["file"].as_str().unwrap_or(""), i.config_path.display());
     }

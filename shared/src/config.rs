@@ -357,12 +357,15 @@ impl Default for ControllerConfig {
 }
 
 impl ControllerConfig {
-    /// The default solve budget of gain update `ahead`, as a fraction of T: the solve ahead
-    /// starts right after an answer, so it may use the rest of that period and then the next
-    /// state's own budget; 0.3 T of the period is left for the answer's round trip and the
-    /// wake-ups around it.
-    pub fn ahead_budget_fraction(&self) -> f64 {
-        self.solve_budget_fraction + 0.7
+    /// The default solve budget of a law with this gain update, as a fraction of T:
+    /// `solve_budget_fraction`, and for `ahead` 0.7 more: its solve starts right after an
+    /// answer, so it may use the rest of that period and then the next state's own budget;
+    /// 0.3 T of the period is left for the answer's round trip and the wake-ups around it.
+    pub fn budget_fraction(&self, gain_update: crate::choice::GainUpdate) -> f64 {
+        match gain_update {
+            crate::choice::GainUpdate::Ahead => self.solve_budget_fraction + 0.7,
+            crate::choice::GainUpdate::Sync | crate::choice::GainUpdate::Async => self.solve_budget_fraction,
+        }
     }
 }
 
