@@ -35,6 +35,9 @@ pub struct DeadlineMonitor {
 
 impl DeadlineMonitor {
     pub fn observe(&mut self, step: u64, out: &ControlOutput, budget: Option<Duration>) {
+        if out.status == SolveStatus::NotSolved {
+            return; // no solve, no deadline
+        }
         let missed = out.status != SolveStatus::Solved;
         match out.status {
             SolveStatus::Solved => {}
@@ -42,6 +45,7 @@ impl DeadlineMonitor {
             SolveStatus::SolverFailure => self.misses.solver_failure += 1,
             SolveStatus::Infeasible => self.misses.infeasible += 1,
             SolveStatus::VerificationFailed => self.misses.verification_failed += 1,
+            SolveStatus::NotSolved => {}
         }
         if out.gain_source == GainSource::None {
             self.misses.no_gain += 1;
@@ -68,7 +72,7 @@ impl DeadlineMonitor {
 /// The verdict word of the contract for a step's output.
 pub fn verdict_of(out: &ControlOutput) -> u32 {
     let cause = match (out.gain_source, out.status) {
-        (GainSource::None, _) => verdict::NO_GAIN,
+        (GainSource::None | GainSource::SafeState, _) | (_, SolveStatus::NotSolved) => verdict::NO_GAIN,
         (_, SolveStatus::Solved) => verdict::ON_TIME,
         (_, SolveStatus::BudgetExceeded) => verdict::BUDGET_EXCEEDED,
         (_, SolveStatus::SolverFailure) => verdict::SOLVER_FAILURE,

@@ -39,6 +39,9 @@ pub enum GainSource {
     Fallback,
     /// No gain accepted yet: u = u_d.
     None,
+    /// The command sent was the safe-state command, not the law's (`--on-outside-design
+    /// safe-state` after `outside_design`).
+    SafeState,
 }
 
 impl GainSource {
@@ -48,6 +51,7 @@ impl GainSource {
             GainSource::Ahead => "ahead",
             GainSource::Fallback => "fallback",
             GainSource::None => "none",
+            GainSource::SafeState => "safe_state",
         }
     }
 }
@@ -68,6 +72,32 @@ pub struct ControlOutput {
     pub iterations: u32,
     /// The output stage had to scale u_e down to keep ||u|| <= u_max.
     pub input_clamped: bool,
+}
+
+impl ControlOutput {
+    /// A step answered with the safe-state command `u` without running the law: no solve,
+    /// no gain (`u_d` the reference's feed-forward at the step).
+    pub fn not_solved(z: &State, reference: &ReferencePoint, u_d: Input, u: Input) -> ControlOutput {
+        ControlOutput {
+            u: u_d,
+            u_e: Input::zeros(),
+            u_d,
+            e_world: world_error(z, &reference.z),
+            gamma: None,
+            status: SolveStatus::NotSolved,
+            gain_source: GainSource::None,
+            solve_time: Duration::ZERO,
+            iterations: 0,
+            input_clamped: false,
+        }
+        .with_safe_command(u)
+    }
+
+    /// This step as sent when the safe-state command `u` replaced the law's: the record shows
+    /// the command the plant received; the solve's fields stay.
+    pub fn with_safe_command(self, u: Input) -> ControlOutput {
+        ControlOutput { u, u_e: u - self.u_d, gain_source: GainSource::SafeState, input_clamped: false, ..self }
+    }
 }
 
 /// A control law as the loops see it: a measurement in, a command out.

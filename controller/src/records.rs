@@ -79,6 +79,7 @@ pub struct StatusCounts {
     pub budget_exceeded: usize,
     pub solver_failure: usize,
     pub verification_failed: usize,
+    pub not_solved: usize,
 }
 
 impl StatusCounts {
@@ -89,6 +90,7 @@ impl StatusCounts {
             SolveStatus::BudgetExceeded => self.budget_exceeded += 1,
             SolveStatus::SolverFailure => self.solver_failure += 1,
             SolveStatus::VerificationFailed => self.verification_failed += 1,
+            SolveStatus::NotSolved => self.not_solved += 1,
         }
     }
 }
@@ -152,7 +154,7 @@ impl TrackingSummary {
             match r.output.gain_source {
                 GainSource::Fallback => fallback += 1,
                 GainSource::None => none += 1,
-                GainSource::Fresh | GainSource::Ahead => {}
+                GainSource::Fresh | GainSource::Ahead | GainSource::SafeState => {}
             }
             clamped += usize::from(r.output.input_clamped);
             max_u = max_u.max(r.output.u.norm());
@@ -173,9 +175,11 @@ impl TrackingSummary {
             .map(StepRecord::position_error)
             .fold(0.0, f64::max);
         let first = records.first();
-        let solve_ms: Vec<f64> = records.iter().map(|r| r.output.solve_time.as_secs_f64() * 1e3).collect();
-        let iterations: Vec<f64> = records.iter().map(|r| r.output.iterations as f64).collect();
-        let ages: Vec<f64> = records.iter().map(|r| r.gain_age_steps as f64).collect();
+        // the solve and gain statistics are over the steps that ran the law
+        let solved = || records.iter().filter(|r| r.output.status != SolveStatus::NotSolved);
+        let solve_ms: Vec<f64> = solved().map(|r| r.output.solve_time.as_secs_f64() * 1e3).collect();
+        let iterations: Vec<f64> = solved().map(|r| r.output.iterations as f64).collect();
+        let ages: Vec<f64> = solved().map(|r| r.gain_age_steps as f64).collect();
         TrackingSummary {
             law: labels.law.into(),
             formulation: labels.formulation.into(),
@@ -279,7 +283,7 @@ impl TrackingAccumulator {
         match o.gain_source {
             GainSource::Fallback => self.fallback += 1,
             GainSource::None => self.none += 1,
-            GainSource::Fresh | GainSource::Ahead => {}
+            GainSource::Fresh | GainSource::Ahead | GainSource::SafeState => {}
         }
         self.clamped += usize::from(o.input_clamped);
         self.max_u = self.max_u.max(o.u.norm());
@@ -305,13 +309,15 @@ impl TrackingAccumulator {
         while self.window.front().is_some_and(|&(t, _)| t < r.t - LAST_WINDOW_S + 1e-9) {
             self.window.pop_front();
         }
-        let ns = o.solve_time.as_nanos().min(u64::MAX as u128) as u64;
-        self.solve_ns.saturating_record(ns);
-        self.max_solve_ns = self.max_solve_ns.max(ns);
-        self.iterations.saturating_record(u64::from(o.iterations));
-        self.max_iterations = self.max_iterations.max(u64::from(o.iterations));
-        self.ages.saturating_record(r.gain_age_steps);
-        self.max_age = self.max_age.max(r.gain_age_steps);
+        if o.status != SolveStatus::NotSolved {
+            let ns = o.solve_time.as_nanos().min(u64::MAX as u128) as u64;
+            self.solve_ns.saturating_record(ns);
+            self.max_solve_ns = self.max_solve_ns.max(ns);
+            self.iterations.saturating_record(u64::from(o.iterations));
+            self.max_iterations = self.max_iterations.max(u64::from(o.iterations));
+            self.ages.saturating_record(r.gain_age_steps);
+            self.max_age = self.max_age.max(r.gain_age_steps);
+        }
     }
 
     /// Steps pushed so far.

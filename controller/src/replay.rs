@@ -63,6 +63,9 @@ pub struct ReplayReport {
     pub verdict_mismatches: usize,
     pub final_states: usize,
     pub open_loop_answers: usize,
+    /// Safe-state commands answering states that were not rejected (`--on-outside-design
+    /// safe-state` after `outside_design`): not the law's command, not fed.
+    pub safe_state_answers: usize,
     pub unanswered_states: usize,
     pub controller_runs: usize,
     /// `lockstep` or `realtime` (from the states' flags).
@@ -185,17 +188,21 @@ pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, Rep
             controller_run = Some(t.controller_run_id);
             report.controller_runs += 1;
         }
+        if t.flags & torque_flags::SAFE_COMMAND != 0 {
+            // the controller is latched in its safe state from here to the end of its run and
+            // runs its law no more
+            report.safe_state_answers += 1;
+            continue;
+        }
         let law = law.as_mut().expect("built above");
         let z = State::from_column_slice(&s.z);
         if !s.previous_answer_applied() {
             law.command_not_applied();
         }
         let out = law.update(s.plant_time_s, &z);
-        // as the controller did once it had answered: with its law's command, or with the
-        // safe command it sent instead (a torque fault injected after that is not what the
-        // controller meant, and a replayed law's command is what it would have predicted with)
-        let sent = if t.flags & torque_flags::SAFE_COMMAND != 0 { shared::model::Input::new(t.u[0], t.u[1]) } else { out.u };
-        law.after_answer(s.plant_time_s, &z, &sent);
+        // as the controller did once it had answered (a torque fault injected after that is
+        // not what the controller meant, and its law's command is what it predicted with)
+        law.after_answer(s.plant_time_s, &z, &out.u);
         let replayed = [out.u[0], out.u[1]];
         report.compared += 1;
         if crate::deadline::verdict_of(&out) != t.verdict {
@@ -240,8 +247,8 @@ pub fn report_text(r: &ReplayReport) -> String {
         r.max_abs_du_seq.map_or(String::new(), |q| format!(" at seq {q}"))
     );
     s += &format!(
-        "  not fed: {} final, {} open-loop answers, {} without a recorded answer; {} controller run(s); {} verdict mismatches\n",
-        r.final_states, r.open_loop_answers, r.unanswered_states, r.controller_runs, r.verdict_mismatches
+        "  not fed: {} final, {} open-loop answers, {} safe-state answers, {} without a recorded answer; {} controller run(s); {} verdict mismatches\n",
+        r.final_states, r.open_loop_answers, r.safe_state_answers, r.unanswered_states, r.controller_runs, r.verdict_mismatches
     );
     if let Some(d) = &r.first_difference {
         s += &format!("  first difference: plant run {} seq {}: recorded u {:?}, replayed {:?}\n", d.plant_run_id, d.seq, d.recorded_u, d.replayed_u);

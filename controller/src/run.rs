@@ -26,9 +26,9 @@ use runtime::{notify, signals};
 use shared::timing::{LatencyRecorder, LatencyStats};
 
 use controller::deadline::{verdict_of, DeadlineMisses, DeadlineMonitor};
-use controller::law::ControlLaw;
+use controller::law::{ControlLaw, ControlOutput};
 use controller::offline::{build_law, LawChoice};
-use controller::assurance::{observation, AssuranceMonitor, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
+use controller::assurance::{observation, AssuranceMonitor, AssuranceStep, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
 use controller::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 
 pub struct RunOptions {
@@ -488,8 +488,11 @@ impl<'a> Session<'a> {
             std::thread::sleep(self.opts.faults.duration());
         }
         self.connect(&sample);
-        let law = self.law.as_mut().expect("built at start");
         let z = State::from_column_slice(&sample.z);
+        if self.outside_safe {
+            return self.answer_safe_state(endpoint, &sample, &z, received_ns, fault);
+        }
+        let law = self.law.as_mut().expect("built at start");
         if !sample.previous_answer_applied() {
             law.command_not_applied();
         }
@@ -527,16 +530,53 @@ impl<'a> Session<'a> {
             eprintln!("controller: run-time assurance: {} samples up to step {} without a transition to check (consecutive sequence numbers, answer applied)", self.config.assurance.window, sample.seq);
         }
         self.last_answer_from_law = !self.outside_safe;
-        if self.outside_safe {
-            let u = self.safe_input.input(&z);
-            torque.u = [u[0], u[1]];
+        // the record shows what the plant received
+        let sent = if self.outside_safe {
+            let safe = output.with_safe_command(self.safe_input.input(&z));
+            torque.u = [safe.u[0], safe.u[1]];
+            torque.verdict = verdict_of(&safe);
             torque.flags |= torque_flags::SAFE_COMMAND;
+            torque.flags &= !torque_flags::SATURATED;
             self.safe_commands += 1;
+            safe
+        } else {
+            output
+        };
+        let record = StepRecord { t: sample.plant_time_s, z, z_d, output: sent, gain_age_steps, assurance, state_recv_mono_ns: Some(received_ns) };
+        self.send_and_record(endpoint, torque, &record, sample.seq, fault)?;
+        if matches!(outcome, Handled::Continue) && !self.outside_safe {
+            // gain update ahead solves the next step's problem here, with this answer out
+            let sent = shared::model::Input::new(self.last_u[0], self.last_u[1]);
+            self.law.as_mut().expect("built at start").after_answer(sample.plant_time_s, &z, &sent);
         }
+        Ok(outcome)
+    }
+
+    /// Latched in the safe state (`--on-outside-design safe-state`): the safe-state command at
+    /// once, without running the law, whose gain would not be used (a solve here only made
+    /// the safe command late). Recorded as a step without a solve.
+    fn answer_safe_state(&mut self, endpoint: &mut ControllerEndpoint, sample: &StateSample, z: &State, received_ns: u64, fault: Option<FaultKind>) -> Result<Handled, RunError> {
+        let law = self.law.as_ref().expect("built at start");
+        let reference = law.reference_at(sample.plant_time_s);
+        let u_d = reference.feed_forward(&self.config.nominal().gains());
+        let output = ControlOutput::not_solved(z, &reference, u_d, self.safe_input.input(z));
+        let mut torque = TorqueSample::answering(sample, self.run_id, [output.u[0], output.u[1]], verdict_of(&output));
+        torque.flags |= torque_flags::SAFE_COMMAND;
+        torque.recv_mono_ns = received_ns;
+        self.safe_commands += 1;
+        let record = StepRecord { t: sample.plant_time_s, z: *z, z_d: reference.z, output, gain_age_steps: 0, assurance: AssuranceStep::default(), state_recv_mono_ns: Some(received_ns) };
+        self.send_and_record(endpoint, torque, &record, sample.seq, fault)?;
+        Ok(Handled::Continue)
+    }
+
+    /// The end of every answered step: publish, then time, count, and write the row (the
+    /// record's output is what was sent).
+    fn send_and_record(&mut self, endpoint: &mut ControllerEndpoint, mut torque: TorqueSample, record: &StepRecord, seq: u64, fault: Option<FaultKind>) -> Result<(), RunError> {
+        let output = &record.output;
+        let received_ns = torque.recv_mono_ns;
         torque.step_ns = mono_now_ns().saturating_sub(received_ns);
-        let record = StepRecord { t: sample.plant_time_s, z, z_d, output, gain_age_steps, assurance, state_recv_mono_ns: Some(received_ns) };
         self.last_u = torque.u;
-        if let Some(sent_ns) = self.publish(endpoint, torque, sample.seq, fault)? {
+        if let Some(sent_ns) = self.publish(endpoint, torque, seq, fault)? {
             self.step_rec.record_ns(sent_ns.saturating_sub(received_ns));
             if self.step_stamps_ns.len() < self.step_stamps_ns.capacity() {
                 self.step_stamps_ns.push(received_ns);
@@ -546,27 +586,22 @@ impl<'a> Session<'a> {
         if !output.solve_time.is_zero() {
             self.solve_rec.record_ns(output.solve_time.as_nanos() as u64);
         }
-        self.monitor.observe(sample.seq, &output, self.budget);
+        self.monitor.observe(seq, output, self.budget);
         self.answered += 1;
         self.clamped += u64::from(output.input_clamped);
         // Flushed per row: after any fault what was written is complete.
         // Whole rows only: a failed write (full disk) leaves the file at its last whole row.
         self.line.clear();
-        write_row(&mut self.line, &record).map_err(|e| RunError::Io(e.to_string()))?;
+        write_row(&mut self.line, record).map_err(|e| RunError::Io(e.to_string()))?;
         self.csv.write_row(&self.line)?;
-        self.tracking.push(&record);
+        self.tracking.push(record);
         // Periodic summary, so a run killed later still leaves a recent one. Building it
         // takes about 0.2 ms of this thread: at 1 kHz not every 50 periods.
         if self.answered.is_multiple_of(shared::records::CHECKPOINT_PERIODS) && self.last_checkpoint.is_none_or(|at| at.elapsed() >= CHECKPOINT_MIN_INTERVAL) {
             self.last_checkpoint = Some(Instant::now());
             self.write(None)?;
         }
-        if matches!(outcome, Handled::Continue) {
-            // gain update ahead solves the next step's problem here, with this answer out
-            let sent = shared::model::Input::new(self.last_u[0], self.last_u[1]);
-            self.law.as_mut().expect("built at start").after_answer(sample.plant_time_s, &z, &sent);
-        }
-        Ok(outcome)
+        Ok(())
     }
 
     fn event(&mut self, kind: &'static str, cause: &'static str, seq: u64, now: u64) {

@@ -149,8 +149,11 @@ pub mod torque_flags {
     /// (plant restart, or the controller restarted mid-run).
     pub const RESYNC: u32 = 1 << 2;
     /// `u` is the safe-state command ([`crate::safe_state::SafeInput`]), not a feedback law:
-    /// the controller rejected `safety.watchdog_periods` states in a row. Sent with the cause
-    /// [`verdict::BAD_STATE`](crate::contract::verdict::BAD_STATE) and without `FALLBACK`.
+    /// the controller rejected `safety.watchdog_periods` states in a row (sent with the cause
+    /// [`verdict::BAD_STATE`](crate::contract::verdict::BAD_STATE) and without `FALLBACK`), or
+    /// it is latched in its safe state after `outside_design` (`--on-outside-design
+    /// safe-state`; cause [`verdict::NO_GAIN`](crate::contract::verdict::NO_GAIN): a command
+    /// to apply).
     pub const SAFE_COMMAND: u32 = 1 << 3;
     /// All flags defined by this contract version; other bits must be zero.
     pub const KNOWN: u32 = FINAL | SATURATED | RESYNC | SAFE_COMMAND;
@@ -169,8 +172,10 @@ pub mod verdict {
     pub const SOLVER_FAILURE: u32 = 2;
     /// The LMI problem was reported (primal or dual) infeasible.
     pub const INFEASIBLE: u32 = 3;
-    /// No gain is available at all (first step failed and no gain was ever accepted);
-    /// `u` is the controller's documented no-gain output, not a feedback law.
+    /// No gain is used: none is available at all (first step failed and no gain was ever
+    /// accepted), `u` the controller's documented no-gain output; or, with
+    /// [`SAFE_COMMAND`](crate::contract::torque_flags::SAFE_COMMAND), `u` is the safe-state
+    /// command. Not a feedback law; applied.
     pub const NO_GAIN: u32 = 4;
     /// A solution came back but failed the controller's verification (e.g. the LMIs do not hold
     /// within tolerance, non-finite gain); it was discarded.

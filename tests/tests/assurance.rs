@@ -158,11 +158,32 @@ fn on_outside_design_exit_ends_the_controller_with_code_5_and_safe_state_command
     assert_eq!(s["answered"].as_u64().unwrap(), step + 1, "it answered the detecting sample, then stopped");
 
     let dir = TempDir::new("as-safe");
-    let (_, cdir, code) = two_process(&dir, &["--mass-scale", "2"], &["--on-outside-design", "safe-state"]);
+    let (pdir, cdir, code) = two_process(&dir, &["--mass-scale", "2"], &["--on-outside-design", "safe-state"]);
     assert_eq!(code, 0);
     let s = read_json(&cdir.join("summary.json"));
     let step = detected("safe-state", &s["tracking"]["assurance"], "beta");
     assert_eq!(s["safe_state_commands"].as_u64().unwrap(), 200 - step, "every answer from the detection on: {s}");
+    // From the detection on the record shows the safe command the plant applied, and after
+    // the detecting step the law no longer runs: no solve holds up the safe command.
+    let traj = Csv::read(&cdir.join("trajectory.csv"));
+    let plant = Csv::read(&pdir.join("plant.csv"));
+    assert_eq!(traj.rows.len(), 200);
+    let (gain, status, iters, solve, gamma) = (traj.col("gain"), traj.col("status"), traj.col("iterations"), traj.col("solve_us"), traj.col("gamma"));
+    let (u1, u2, pu1, pu2, pseq, pverdict) = (traj.col("u1"), traj.col("u2"), plant.col("u1"), plant.col("u2"), plant.col("seq"), plant.col("verdict_name"));
+    for (k, r) in traj.rows.iter().enumerate() {
+        let latched = k as u64 > step;
+        assert_eq!(r[gain] == "safe_state", k as u64 >= step, "row {k}: {r:?}");
+        assert_eq!(r[status] == "not_solved", latched, "row {k}: {r:?}");
+        if latched {
+            assert!(r[iters] == "0" && r[solve] == "0" && r[gamma].is_empty(), "row {k}: {r:?}");
+        }
+        if k as u64 >= step {
+            let p = plant.rows.iter().find(|p| p[pseq] == k.to_string()).unwrap_or_else(|| panic!("no plant row {k}"));
+            assert_eq!((&r[u1], &r[u2]), (&p[pu1], &p[pu2]), "row {k}: the command recorded is the one applied");
+            assert_eq!(p[pverdict], "no_gain", "plant row {k}: the safe command's verdict: {p:?}");
+        }
+    }
+    assert_eq!(s["tracking"]["status_counts"]["not_solved"].as_u64().unwrap(), 199 - step, "{s}");
 
     let mut bad = command("controller");
     bad.args(["run", "--on-outside-design", "panic"]);

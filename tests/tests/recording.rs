@@ -698,3 +698,31 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
     expect_exit("rehearse --record unwritable", &out, 1, &["/proc/x.mcap"]);
     assert!(!dir.join("run/plant/plant.csv").exists(), "the loop did not start");
 }
+
+/// `controller run --on-outside-design safe-state`, recorded: the answers from the detection
+/// on are safe-state commands, which the replay counts and does not feed, and every answer
+/// before them replays bit for bit (lockstep).
+#[test]
+fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answers() {
+    let dir = TempDir::new("recsafe");
+    let prefix = unique_prefix("recsafe");
+    let file = dir.join("safe.mcap");
+    let recorder = start_recorder(&dir, &prefix, &["--out", file.to_str().unwrap()]);
+    let mut c = command("controller");
+    c.args(["run", "--solver", "ipm", "--on-outside-design", "safe-state", "--prefix", &prefix, "--plant-timeout-s", "30", "--out"]).arg(dir.join("controller"));
+    let controller = Proc::spawn("controller run", c);
+    let mut p = command("plant");
+    p.args(["--mass-scale", "2", "--prefix", &prefix, "--out"]).arg(dir.join("plant"));
+    expect_success("plant", &Proc::spawn("plant", p).finish());
+    expect_success("controller run", &controller.finish());
+    recorder.signal(libc::SIGTERM);
+    let stopped = recorder.finish();
+    assert!(matches!(stopped.status.code(), Some(0 | 143)), "recorder: {stopped:?}");
+    let safe = read_json(&dir.join("controller/summary.json"))["safe_state_commands"].as_u64().unwrap();
+    assert!(safe > 0 && safe < 200, "outside_design raised part way: {safe} safe-state commands");
+    let (o, r) = replay(&file, &["--solver", "ipm"], &dir.join("r.json"));
+    expect_success("replay of a safe-state latch", &o);
+    assert_eq!(r["safe_state_answers"].as_u64(), Some(safe), "{r}");
+    assert_eq!(r["compared"].as_u64(), Some(200 - safe), "{r}");
+    assert_eq!((&r["differing"], &r["verdict_mismatches"]), (&Value::from(0), &Value::from(0)), "{r}");
+}

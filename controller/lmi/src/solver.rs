@@ -53,6 +53,9 @@ pub enum SolveStatus {
     SolverFailure,
     /// The solver claimed success but the point fails the LMI verification or Q is singular.
     VerificationFailed,
+    /// No solve at this step: the controller answered with its safe-state command instead of
+    /// running the law (`--on-outside-design safe-state`). No solver returns it.
+    NotSolved,
 }
 
 impl SolveStatus {
@@ -63,6 +66,7 @@ impl SolveStatus {
             SolveStatus::BudgetExceeded => "budget_exceeded",
             SolveStatus::SolverFailure => "solver_failure",
             SolveStatus::VerificationFailed => "verification_failed",
+            SolveStatus::NotSolved => "not_solved",
         }
     }
 }
