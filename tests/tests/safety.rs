@@ -972,6 +972,15 @@ fn bench_round_trips_leave_no_segment_and_no_peer() {
         assert_eq!(o.status.code(), Some(0), "bench-echo on SIGTERM: {}", stderr(&o));
         assert!(t0.elapsed() < Duration::from_secs(1), "bench-echo took {:?} to end", t0.elapsed());
     }
+    // run on its own, the last process of its prefix, it removes its management segment
+    let alone = unique_prefix("bea");
+    let mut c = command("controller");
+    c.args(["bench-echo", "--prefix", &alone, "--wait", "block"]);
+    let echo = Proc::spawn("controller bench-echo", c);
+    wait_for_segment(&alone, |m| m.len() > 0);
+    echo.signal(libc::SIGTERM);
+    assert_eq!(echo.finish().status.code(), Some(0));
+    assert_eq!(segment_of(&alone), None, "a bench-echo on its own left its management segment");
 
     let dir = TempDir::new("benchrt");
     let out = dir.join("bench");

@@ -244,6 +244,8 @@ pub fn echo_peer(prefix: &str, wait: &str) -> Result<(), BenchError> {
     let ipc = IpcConfig::new(prefix)?.with_wait(mode);
     // SIGTERM from the bench ends the loop and drops the endpoint (its ports and services)
     runtime::signals::install();
+    // run on its own (not by the bench), the last process of its prefix: its leftovers go
+    let _leftovers = runtime::ipc::LeftoversAtExit(&ipc);
     let mut ctrl = ControllerEndpoint::new(&ipc)?;
     // the bench sends SIGTERM right after an answer, i.e. often before the next wait has
     // begun: EINTR alone would miss that one and the peer would end only at the timeout
