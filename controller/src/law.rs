@@ -77,7 +77,7 @@ pub struct ControlOutput {
 impl ControlOutput {
     /// A step answered with the safe-state command `u` without running the law: no solve,
     /// no gain (`u_d` the reference's feed-forward at the step).
-    pub fn not_solved(z: &State, reference: &ReferencePoint, u_d: Input, u: Input) -> ControlOutput {
+    pub fn not_solved(z: &State, reference: &ReferencePoint, u_d: Input, (u, clipped): (Input, bool)) -> ControlOutput {
         ControlOutput {
             u: u_d,
             u_e: Input::zeros(),
@@ -90,13 +90,13 @@ impl ControlOutput {
             iterations: 0,
             input_clamped: false,
         }
-        .with_safe_command(u)
+        .with_safe_command(u, clipped)
     }
 
-    /// This step as sent when the safe-state command `u` replaced the law's: the record shows
-    /// the command the plant received; the solve's fields stay.
-    pub fn with_safe_command(self, u: Input) -> ControlOutput {
-        ControlOutput { u, u_e: u - self.u_d, gain_source: GainSource::SafeState, input_clamped: false, ..self }
+    /// This step as sent when the safe-state command `u` (`clipped` to the input bound, or
+    /// not) replaced the law's: the record shows the command sent; the solve's fields stay.
+    pub fn with_safe_command(self, u: Input, clipped: bool) -> ControlOutput {
+        ControlOutput { u, u_e: u - self.u_d, gain_source: GainSource::SafeState, input_clamped: clipped, ..self }
     }
 }
 

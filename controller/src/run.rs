@@ -57,6 +57,12 @@ pub struct RunOptions {
     pub on_outside_design: OutsideDesignAction,
 }
 
+/// Flags a torque as the safe-state command, SATURATED when that command was scaled down to
+/// the input bound (and not because of a law's command it replaced).
+fn mark_safe_command(torque: &mut TorqueSample, clipped: bool) {
+    torque.flags = (torque.flags & !torque_flags::SATURATED) | torque_flags::SAFE_COMMAND | if clipped { torque_flags::SATURATED } else { 0 };
+}
+
 /// The shortest wall-clock time between two periodic summaries (they come every
 /// `CHECKPOINT_PERIODS` answers otherwise).
 const CHECKPOINT_MIN_INTERVAL: Duration = Duration::from_secs(1);
@@ -162,8 +168,10 @@ pub struct RunSummary {
     /// Answers to rejected states (verdict `BAD_STATE`): not computed from the state they
     /// answer, so open loop. The plant counts each as a period without a valid torque.
     pub open_loop_answers: u64,
-    /// Of those, the safe-state commands (flag `SAFE_COMMAND`): sent once
-    /// `safety.watchdog_periods` states in a row were rejected, until a state is accepted.
+    /// Safe-state commands sent (flag `SAFE_COMMAND`): answers to rejected states once
+    /// `safety.watchdog_periods` in a row were rejected, until a state is accepted (a part of
+    /// `open_loop_answers`), and with `--on-outside-design safe-state` every answer from the
+    /// detection on (applied by the plant, not open loop).
     pub safe_state_commands: u64,
     pub plant_runs_seen: u64,
     pub duplicate_samples: u64,
@@ -456,9 +464,9 @@ impl<'a> Session<'a> {
                     self.event("safe_command_start", why.name(), sample.seq, received_ns);
                 }
                 self.safe_commands += 1;
-                let u = self.safe_input.input(&State::from_column_slice(&sample.z));
+                let (u, clipped) = self.safe_input.command(&State::from_column_slice(&sample.z));
                 let mut t = TorqueSample::answering(&sample, self.run_id, [u[0], u[1]], verdict::BAD_STATE);
-                t.flags |= torque_flags::SAFE_COMMAND;
+                mark_safe_command(&mut t, clipped);
                 t
             } else {
                 TorqueSample::answering(&sample, self.run_id, self.last_u, verdict::BAD_STATE | verdict::FALLBACK)
@@ -532,11 +540,11 @@ impl<'a> Session<'a> {
         self.last_answer_from_law = !self.outside_safe;
         // the record shows what the plant received
         let sent = if self.outside_safe {
-            let safe = output.with_safe_command(self.safe_input.input(&z));
+            let (u, clipped) = self.safe_input.command(&z);
+            let safe = output.with_safe_command(u, clipped);
             torque.u = [safe.u[0], safe.u[1]];
             torque.verdict = verdict_of(&safe);
-            torque.flags |= torque_flags::SAFE_COMMAND;
-            torque.flags &= !torque_flags::SATURATED;
+            mark_safe_command(&mut torque, clipped);
             self.safe_commands += 1;
             safe
         } else {
@@ -559,9 +567,9 @@ impl<'a> Session<'a> {
         let law = self.law.as_ref().expect("built at start");
         let reference = law.reference_at(sample.plant_time_s);
         let u_d = reference.feed_forward(&self.config.nominal().gains());
-        let output = ControlOutput::not_solved(z, &reference, u_d, self.safe_input.input(z));
+        let output = ControlOutput::not_solved(z, &reference, u_d, self.safe_input.command(z));
         let mut torque = TorqueSample::answering(sample, self.run_id, [output.u[0], output.u[1]], verdict_of(&output));
-        torque.flags |= torque_flags::SAFE_COMMAND;
+        mark_safe_command(&mut torque, output.input_clamped);
         torque.recv_mono_ns = received_ns;
         self.safe_commands += 1;
         let record = StepRecord { t: sample.plant_time_s, z: *z, z_d: reference.z, output, gain_age_steps: 0, assurance: AssuranceStep::default(), state_recv_mono_ns: Some(received_ns) };

@@ -94,7 +94,7 @@ fn figures_lines(screen: &mut String, i: &Inputs<'_>) {
     );
     say!(
         screen,
-        "  tracking     gamma0 {}  settle {}  final error {}  max |u| {} (u_max {})  fallback steps {}  open-loop answers {} (safe-state commands {})",
+        "  tracking     gamma0 {}  settle {}  final error {}  max |u| {} (u_max {})  fallback steps {}  open-loop answers {}  safe-state commands {}",
         opt_num(t("gamma0"), 3, ""),
         opt_num(t("settle_time_s"), 1, " s"),
         t("final_position_error_m").and_then(Value::as_f64).map_or("-".into(), |e| format!("{e:.2e} m")),

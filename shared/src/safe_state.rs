@@ -42,8 +42,14 @@ impl SafeInput {
     ///   overshoots; over successive periods v and omega go to zero.
     #[inline]
     pub fn input(&self, z: &State) -> Input {
+        self.command(z).0
+    }
+
+    /// [`SafeInput::input`], and whether it was scaled down to the input bound (a command
+    /// sent with it carries SATURATED).
+    pub fn command(&self, z: &State) -> (Input, bool) {
         match self.kind {
-            SafeState::Zero => Input::zeros(),
+            SafeState::Zero => (Input::zeros(), false),
             SafeState::Brake => {
                 let u = Input::new(
                     -z[IV] / (self.gains.beta * self.period_s),
@@ -51,11 +57,11 @@ impl SafeInput {
                 );
                 let n = u.norm();
                 if n.is_finite() && n > self.u_max {
-                    u * (self.u_max / n)
+                    (u * (self.u_max / n), true)
                 } else if n.is_finite() {
-                    u
+                    (u, false)
                 } else {
-                    Input::zeros()
+                    (Input::zeros(), false)
                 }
             }
         }

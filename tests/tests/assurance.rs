@@ -170,6 +170,8 @@ fn on_outside_design_exit_ends_the_controller_with_code_5_and_safe_state_command
     assert_eq!(traj.rows.len(), 200);
     let (gain, status, iters, solve, gamma) = (traj.col("gain"), traj.col("status"), traj.col("iterations"), traj.col("solve_us"), traj.col("gamma"));
     let (u1, u2, pu1, pu2, pseq, pverdict) = (traj.col("u1"), traj.col("u2"), plant.col("u1"), plant.col("u2"), plant.col("seq"), plant.col("verdict_name"));
+    let clamped = traj.col("clamped");
+    let mut at_bound = 0;
     for (k, r) in traj.rows.iter().enumerate() {
         let latched = k as u64 > step;
         assert_eq!(r[gain] == "safe_state", k as u64 >= step, "row {k}: {r:?}");
@@ -181,9 +183,15 @@ fn on_outside_design_exit_ends_the_controller_with_code_5_and_safe_state_command
             let p = plant.rows.iter().find(|p| p[pseq] == k.to_string()).unwrap_or_else(|| panic!("no plant row {k}"));
             assert_eq!((&r[u1], &r[u2]), (&p[pu1], &p[pu2]), "row {k}: the command recorded is the one applied");
             assert_eq!(p[pverdict], "no_gain", "plant row {k}: the safe command's verdict: {p:?}");
+            // the brake scaled down to u_max (4 N m by default) is marked as clipped
+            let norm = r[u1].parse::<f64>().unwrap().hypot(r[u2].parse::<f64>().unwrap());
+            let clipped = norm > 4.0 * (1.0 - 1e-12);
+            at_bound += usize::from(clipped);
+            assert_eq!(r[clamped] == "1", clipped, "row {k}: ||u|| = {norm}: {r:?}");
         }
     }
     assert_eq!(s["tracking"]["status_counts"]["not_solved"].as_u64().unwrap(), 199 - step, "{s}");
+    assert!(at_bound > 0, "the mass x2 robot is fast enough at the detection for the brake to be clipped");
 
     let mut bad = command("controller");
     bad.args(["run", "--on-outside-design", "panic"]);
