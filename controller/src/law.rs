@@ -7,7 +7,7 @@
 //! gain is used (in Kothare's method the previous gain remains stabilising); with no gain
 //! yet, u = u_d. Whatever the gain, the output stage keeps ||u|| <= u_max.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix2, Matrix2x5, Matrix5, Vector5};
 use shared::choice::GainUpdate;
@@ -100,6 +100,19 @@ impl ControlOutput {
     }
 }
 
+/// A step with no time left for a solve: as a solve the budget cut, before it began.
+const NO_TIME: SolveOutcome = SolveOutcome { status: SolveStatus::BudgetExceeded, raw: RawStatus::MaxTime, accepted: None, verification: None, iterations: 0, solve_time: Duration::ZERO };
+
+/// The solver's time limit: the budget, cut to what is left before the deadline if one is
+/// set. None: nothing is left, the solve is not started.
+fn time_left(budget: Option<Duration>, deadline: Option<Instant>) -> Option<Option<Duration>> {
+    let Some(deadline) = deadline else {
+        return Some(budget);
+    };
+    let left = deadline.saturating_duration_since(Instant::now());
+    (!left.is_zero()).then(|| Some(budget.map_or(left, |b| b.min(left))))
+}
+
 /// A control law as the loops see it: a measurement in, a command out.
 pub trait ControlLaw: Send {
     fn name(&self) -> &'static str;
@@ -117,6 +130,10 @@ pub trait ControlLaw: Send {
     fn set_initial_gain(&mut self, _gain: Matrix2x5<f64>) {}
     /// Changes the solve budget of later steps.
     fn set_budget(&mut self, _budget: Option<Duration>) {}
+    /// The latest time the answer of the coming call is still useful (`update`: this step's;
+    /// `after_answer`: the next step's, whose solution is prepared there): a law bounds its
+    /// solves by it as well as by its budget. Set by realtime loops; None: the budget alone.
+    fn set_deadline(&mut self, _deadline: Option<Instant>) {}
     /// Called once the command `u` for the state z at time t has been sent: a law that solves
     /// ahead (gain update `ahead`) solves the next step's problem here, off the answer's path.
     fn after_answer(&mut self, _t: f64, _z: &State, _u: &Input) {}
@@ -191,6 +208,8 @@ pub struct RhcController {
     nominal: shared::model::InputGains,
     solver: Box<dyn LmiSolver>,
     budget: Option<Duration>,
+    /// The latest time the coming call's answer is useful ([`ControlLaw::set_deadline`]).
+    deadline: Option<Instant>,
     verify_tolerance: f64,
     data: ProblemData,
     last_gain: Option<Matrix2x5<f64>>,
@@ -231,6 +250,7 @@ impl RhcController {
             nominal: config.nominal().gains(),
             solver,
             budget,
+            deadline: None,
             verify_tolerance: config.controller.verify_tolerance,
             last_gain: None,
             certificate: None,
@@ -311,7 +331,7 @@ impl RhcController {
                 Err(_) => (self.solve_now(), GainSource::Fresh),
             },
             // no solution to check and no time to solve: as a solve the budget cut
-            None if late => (SolveOutcome { status: SolveStatus::BudgetExceeded, raw: RawStatus::MaxTime, accepted: None, verification: None, iterations: 0, solve_time: Duration::ZERO }, GainSource::Fallback),
+            None if late => (NO_TIME, GainSource::Fallback),
             None => (self.solve_now(), GainSource::Fresh),
         };
         let (gain, source, gamma) = match outcome.accepted {
@@ -349,7 +369,10 @@ impl RhcController {
             Some(a) => self.budget.map(|b| b.mul_f64(a.at_step_share)),
             None => self.budget,
         };
-        solve_and_verify(self.solver.as_mut(), &self.data, budget, self.verify_tolerance)
+        match time_left(budget, self.deadline) {
+            Some(budget) => solve_and_verify(self.solver.as_mut(), &self.data, budget, self.verify_tolerance),
+            None => NO_TIME,
+        }
     }
 
     /// The solve made ahead for the step at time t (taken: used once), or the one made for the
@@ -405,7 +428,11 @@ impl RhcController {
         let u_d_norm = reference.feed_forward(&self.nominal).norm();
         fill_problem(&self.spec, z, &reference, u_d_norm, &mut ahead.data);
         ahead.data.e *= 1.0 + ahead.margin;
-        let outcome = solve_and_verify(self.solver.as_mut(), &ahead.data, self.budget, self.verify_tolerance);
+        let outcome = match time_left(self.budget, self.deadline) {
+            Some(budget) => solve_and_verify(self.solver.as_mut(), &ahead.data, budget, self.verify_tolerance),
+            // judged at its step as a solve the budget cut: the fallback gain at once
+            None => NO_TIME,
+        };
         ahead.prepared = Some((t, outcome));
     }
 }
@@ -426,6 +453,10 @@ impl ControlLaw for RhcController {
 
     fn set_budget(&mut self, budget: Option<Duration>) {
         self.budget = budget;
+    }
+
+    fn set_deadline(&mut self, deadline: Option<Instant>) {
+        self.deadline = deadline;
     }
 
     fn update(&mut self, t: f64, z: &State) -> ControlOutput {

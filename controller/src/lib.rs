@@ -16,4 +16,5 @@ pub mod law;
 pub mod offline;
 pub mod records;
 pub mod replay;
+pub mod schedule;
 pub mod table;

@@ -163,6 +163,11 @@ struct RunArgs {
     /// With --wait spin: spin this long before blocking.
     #[arg(long, default_value_t = 200)]
     spin_us: u32,
+    /// The realtime plant's time scale: its periods are T / X of wall clock (1: a rig in real
+    /// time). Sets the default solve budget and where the plant's answer windows fall, which
+    /// bound every solve; a plant measured to run at another rate is said and followed.
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
     /// Seconds to wait for a plant to appear (at start and after losing it).
     #[arg(long, default_value_t = 10.0)]
     plant_timeout_s: f64,
@@ -300,6 +305,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
         })?;
         args.faults.validate().map_err(|e| ConfigError::new(e.option, e.message))?;
         args.runs.validate()?;
+        runtime::cli::check_time_scale("--time-scale", args.time_scale).map_err(|e| ConfigError::new(e.option, e.message))?;
         Ok((config, plant_timeout, state_timeout, solve_budget))
     })();
     let (config, plant_timeout, state_timeout, solve_budget) = match resolved {
@@ -333,6 +339,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
         out: args.out.clone(),
         runs: args.runs.clone(),
         solve_budget,
+        time_scale: args.time_scale,
         law,
         rt: args.rt.merged_with(&config.rt.controller),
         exit_on_plant_lost: args.on_plant_lost == OnPlantLost::Exit,

@@ -29,6 +29,7 @@ use controller::deadline::{verdict_of, DeadlineMisses, DeadlineMonitor};
 use controller::law::{ControlLaw, ControlOutput};
 use controller::offline::{build_law, LawChoice};
 use controller::assurance::{observation, AssuranceMonitor, AssuranceStep, OutsideDesignAction, VerdictEvent, OUTSIDE_DESIGN_EXIT_CODE};
+use controller::schedule::PlantSchedule;
 use controller::records::{write_row, RunLabels, StepRecord, TrackingAccumulator, TrackingSummary, CSV_HEADER};
 
 pub struct RunOptions {
@@ -45,6 +46,8 @@ pub struct RunOptions {
     pub runs: runtime::runs::RunsArgs,
     /// Explicit solve budget; None: fraction of T in realtime, unlimited in lockstep.
     pub solve_budget: Option<Duration>,
+    /// The realtime plant's time scale (`--time-scale`): its wall-clock period is T / this.
+    pub time_scale: f64,
     pub law: LawChoice,
     pub rt: RtArgs,
     /// Solve once at start for the configured z(0), without a budget, so every later fallback
@@ -55,6 +58,21 @@ pub struct RunOptions {
     pub faults: FaultArgs,
     /// What `outside_design` does besides being recorded.
     pub on_outside_design: OutsideDesignAction,
+}
+
+/// Of a period, what an answer needs after its solve ends (the check of a solution made
+/// ahead, publishing, the transport, a solver's last iteration past its limit): a solve is
+/// bounded to end this much before the plant's deadline.
+const ANSWER_GUARD_PERIODS: f64 = 0.1;
+
+/// The `Instant` of a CLOCK_MONOTONIC time in ns (both read the same clock on Linux).
+fn instant_at_mono_ns(ns: u64) -> Instant {
+    let (now, now_ns) = (Instant::now(), mono_now_ns());
+    if ns >= now_ns {
+        now + Duration::from_nanos(ns - now_ns)
+    } else {
+        now.checked_sub(Duration::from_nanos(now_ns - ns)).unwrap_or(now)
+    }
 }
 
 /// Flags a torque as the safe-state command, SATURATED when that command was scaled down to
@@ -155,6 +173,9 @@ pub struct RunSummary {
     pub gain_update: &'static str,
     pub prefix: String,
     pub solve_budget_ms: Option<f64>,
+    /// Realtime: the plant's wall-clock period the answer windows were placed with (T over
+    /// `--time-scale`, or the measured one if the plant ran at another rate); null in lockstep.
+    pub plant_period_ms: Option<f64>,
     pub answered: u64,
     pub tracking: Option<TrackingSummary>,
     pub deadline_misses: DeadlineMisses,
@@ -240,6 +261,8 @@ struct Session<'a> {
     assurance: AssuranceMonitor,
     /// `--on-outside-design safe-state` after an event: safe-state commands from then on.
     outside_safe: bool,
+    /// Realtime: where the plant's answer windows fall (they bound the law's solves).
+    schedule: Option<PlantSchedule>,
     /// The answer to the previous accepted sample was the law's (not a safe command).
     last_answer_from_law: bool,
 }
@@ -303,6 +326,7 @@ impl<'a> Session<'a> {
             log_rejected: LogLimiter::new(1000),
             assurance: AssuranceMonitor::new(config),
             outside_safe: false,
+            schedule: None,
             last_answer_from_law: false,
         })
     }
@@ -314,9 +338,13 @@ impl<'a> Session<'a> {
         }
         let lockstep = sample.has(state_flags::LOCKSTEP);
         self.mode = if lockstep { "lockstep" } else { "realtime" };
+        let wall_period_s = self.config.simulation.period_s / self.opts.time_scale;
         if self.budget.is_none() && !lockstep {
             let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
-            self.budget = Some(Duration::from_secs_f64(fraction * self.config.simulation.period_s));
+            self.budget = Some(Duration::from_secs_f64(fraction * wall_period_s));
+        }
+        if !lockstep {
+            self.schedule = Some(PlantSchedule::new(wall_period_s * 1e9));
         }
         if let Some(law) = self.law.as_mut() {
             law.set_budget(self.budget);
@@ -496,6 +524,7 @@ impl<'a> Session<'a> {
             std::thread::sleep(self.opts.faults.duration());
         }
         self.connect(&sample);
+        let answer_by = self.place_answer_window(&sample, received_ns);
         let z = State::from_column_slice(&sample.z);
         if self.outside_safe {
             return self.answer_safe_state(endpoint, &sample, &z, received_ns, fault);
@@ -504,6 +533,7 @@ impl<'a> Session<'a> {
         if !sample.previous_answer_applied() {
             law.command_not_applied();
         }
+        law.set_deadline(answer_by.map(instant_at_mono_ns));
         let output = law.update(sample.plant_time_s, &z);
         let mut torque = TorqueSample::answering(&sample, self.run_id, [output.u[0], output.u[1]], verdict_of(&output));
         torque.gamma = output.gamma.unwrap_or(f64::NAN);
@@ -553,11 +583,29 @@ impl<'a> Session<'a> {
         let record = StepRecord { t: sample.plant_time_s, z, z_d, output: sent, gain_age_steps, assurance, state_recv_mono_ns: Some(received_ns) };
         self.send_and_record(endpoint, torque, &record, sample.seq, fault)?;
         if matches!(outcome, Handled::Continue) && !self.outside_safe {
-            // gain update ahead solves the next step's problem here, with this answer out
+            // gain update ahead solves the next step's problem here, with this answer out,
+            // within the next answer's window
             let sent = shared::model::Input::new(self.last_u[0], self.last_u[1]);
-            self.law.as_mut().expect("built at start").after_answer(sample.plant_time_s, &z, &sent);
+            let next_by = self.schedule.as_ref().and_then(|s| s.answer_by_ns(sample.seq + 1, ANSWER_GUARD_PERIODS));
+            let law = self.law.as_mut().expect("built at start");
+            law.set_deadline(next_by.map(instant_at_mono_ns));
+            law.after_answer(sample.plant_time_s, &z, &sent);
         }
         Ok(outcome)
+    }
+
+    /// Realtime: places the plant's schedule with this accepted sample; returns the latest
+    /// time (CLOCK_MONOTONIC, ns) its answer is still useful.
+    fn place_answer_window(&mut self, sample: &StateSample, received_ns: u64) -> Option<u64> {
+        let schedule = self.schedule.as_mut()?;
+        if let Some(m) = schedule.observe(sample.plant_run_id, sample.seq, sample.send_mono_ns, received_ns) {
+            eprintln!(
+                "controller: the plant's period is {:.3} ms, not the {:.3} ms of --time-scale {}; its answer windows are placed with the measured one",
+                m.measured_ms, m.assumed_ms, self.opts.time_scale
+            );
+            self.event("plant_period_mismatch", "", sample.seq, received_ns);
+        }
+        self.schedule.as_ref()?.answer_by_ns(sample.seq, ANSWER_GUARD_PERIODS)
     }
 
     /// Latched in the safe state (`--on-outside-design safe-state`): the safe-state command at
@@ -661,6 +709,7 @@ impl<'a> Session<'a> {
             gain_update: opts.law.gain_update.name(),
             prefix: opts.prefix.clone(),
             solve_budget_ms: self.budget.map(|b| b.as_secs_f64() * 1e3),
+            plant_period_ms: self.schedule.as_ref().map(|s| s.period_ns() / 1e6),
             answered: self.answered,
             tracking,
             deadline_misses: self.monitor.misses,

@@ -231,3 +231,38 @@ fn a_late_step_with_no_solution_to_check_answers_at_once_when_the_law_has_a_gain
     let out = not_held.update(t, &z);
     assert_eq!((out.gain_source, out.status), (GainSource::Fresh, SolveStatus::Solved));
 }
+
+#[test]
+fn a_deadline_already_past_starts_no_solve_and_answers_with_the_last_gain() {
+    // Realtime loops bound every solve by the plant's answer window: one already closed
+    // starts none, in the synchronous law and in the solve ahead, however large the budget.
+    let config = Config::default();
+    let sim = &config.simulation;
+    let past = || Some(std::time::Instant::now() - std::time::Duration::from_millis(1));
+    let later = || Some(std::time::Instant::now() + std::time::Duration::from_secs(60));
+    for ahead in [false, true] {
+        let mut law = law(&config, ahead);
+        law.set_budget(Some(std::time::Duration::from_secs(10)));
+        let mut z = sim.initial_state();
+        law.before_first_step(0.0, &z);
+        for k in 0..6u64 {
+            let t = k as f64 * sim.period_s;
+            // steps 0 and 1 inside their windows; from step 2 on every window is closed
+            law.set_deadline(if k < 2 { later() } else { past() });
+            let out = law.update(t, &z);
+            // ahead, step 2 applies the solution made in step 1's window (checked, not solved)
+            let solved = if ahead { k < 3 } else { k < 2 };
+            let expected = if solved { SolveStatus::Solved } else { SolveStatus::BudgetExceeded };
+            assert_eq!(out.status, expected, "ahead {ahead}, step {k}: {out:?}");
+            if !solved {
+                assert_eq!((out.gain_source, out.iterations), (GainSource::Fallback, 0), "ahead {ahead}, step {k}");
+                assert!(out.solve_time < std::time::Duration::from_micros(50), "no solve ran: {:?}", out.solve_time);
+            }
+            // the next step's window: open after steps 0 and 1 (the solve ahead for step 2 is
+            // made in it), closed from step 2 on
+            law.set_deadline(if k < 2 { later() } else { past() });
+            law.after_answer(t, &z, &out.u);
+            z = shared::model::integrate_zoh(&config.nominal().gains(), &z, &out.u, sim.period_s, sim.rk4_substeps);
+        }
+    }
+}

@@ -69,6 +69,9 @@ pub(crate) fn process_args(cli: &Cli, r: &Resolved<'_>) -> (Vec<String>, Vec<Str
         s(cli.peer_timeout_s),
         "--state-timeout-s".into(),
         s(r.derived.state_timeout_s),
+        // where the plant's answer windows fall
+        "--time-scale".into(),
+        s(cli.time_scale),
     ]);
     ctl_args.extend(ctl_faults);
     if let Some(b) = r.budget_ms {
@@ -152,6 +155,7 @@ mod tests {
         assert_eq!(value(&ctl, "--solve-budget-ms"), Some("12.5"));
         assert_eq!(value(&ctl, "--gain-update"), Some("async"));
         assert_eq!(value(&plant, "--mode"), Some("realtime"));
+        assert!(value(&ctl, "--time-scale").is_some() && value(&ctl, "--time-scale") == value(&plant, "--time-scale"));
         assert!(!plant.iter().chain(&ctl).any(|a| a == "--out"), "--out is added per start");
     }
 

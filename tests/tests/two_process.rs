@@ -322,6 +322,8 @@ fn realtime_at_time_scale_10_converges_and_reports_timing() {
     check_stats("wakeup_jitter_us", &t["wakeup_jitter_us"], steps - skipped);
     check_stats("period_us", &t["period_us"], steps - skipped - 1);
     assert!((t["wall_period_us"].as_f64().unwrap() - 10_000.0).abs() < 1e-6);
+    // the controller was told the time scale: the answer windows are placed on 10 ms periods
+    assert_eq!(read_json(&dir.join("controller/summary.json"))["plant_period_ms"], 10.0);
     for name in ["solve_us", "step_us", "round_trip_us", "wakeup_jitter_us", "period_us"] {
         assert!(dir.join(format!("{name}.hist.txt")).is_file(), "{name}.hist.txt");
         assert!(dir.join(format!("{name}_hist.png")).is_file(), "{name}_hist.png");
@@ -460,5 +462,31 @@ fn a_plant_without_controller_gives_up_with_exit_3() {
     assert_eq!(s["exit_code"], 3);
     assert_eq!(s["published"], 0);
     let _ = IpcConfig::new(&prefix).unwrap().remove_leftovers();
+    assert_no_leftovers(&prefix);
+}
+
+/// A standalone `controller run` told the wrong time scale (the default 1, a 100 ms period)
+/// against a realtime plant at 10 ms: it measures the plant's period from its stamps, says so
+/// once, and places the answer windows with the measured one.
+#[test]
+fn a_plant_running_at_another_rate_than_the_time_scale_says_is_measured_and_followed() {
+    let dir = TempDir::new("period");
+    let prefix = unique_prefix("per");
+    let mut c = command("controller");
+    c.args(["run", "--solver", "ipm", "--prefix", &prefix, "--plant-timeout-s", "30", "--out"]).arg(dir.join("controller"));
+    let controller = Proc::spawn("controller run", c);
+    let mut p = command("plant");
+    // 100 periods of 10 ms
+    p.args(["--mode", "realtime", "--time-scale", "10", "--duration", "10", "--prefix", &prefix, "--out"]).arg(dir.join("plant"));
+    expect_success("plant", &Proc::spawn("plant", p).finish());
+    let out = controller.finish();
+    expect_success("controller run", &out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.matches("the plant's period is").count(), 1, "said once: {stderr}");
+    assert!(stderr.contains("not the 100.000 ms of --time-scale 1"), "{stderr}");
+    let s = read_json(&dir.join("controller/summary.json"));
+    let measured = s["plant_period_ms"].as_f64().unwrap();
+    assert!((measured - 10.0).abs() < 0.1, "measured {measured} ms");
+    assert!(s.to_string().contains("plant_period_mismatch"), "{s}");
     assert_no_leftovers(&prefix);
 }
