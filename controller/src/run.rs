@@ -568,7 +568,7 @@ impl<'a> Session<'a> {
             eprintln!("controller: run-time assurance: {} samples up to step {} without a transition to check (consecutive sequence numbers, answer applied)", self.config.assurance.window, sample.seq);
         }
         self.last_answer_from_law = !self.outside_safe;
-        // the record shows what the plant received
+        // the record shows the command sent
         let sent = if self.outside_safe {
             let (u, clipped) = self.safe_input.command(&z);
             let safe = output.with_safe_command(u, clipped);

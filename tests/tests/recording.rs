@@ -701,7 +701,9 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
 
 /// `controller run --on-outside-design safe-state`, recorded: the answers from the detection
 /// on are safe-state commands, which the replay counts and does not feed, and every answer
-/// before them replays bit for bit (lockstep).
+/// before them replays bit for bit (lockstep). Latched, the loop runs at tens of us a step
+/// and the recorder does not keep every sample (it may miss some when a loop outpaces it):
+/// the counts are checked against what the file holds.
 #[test]
 fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answers() {
     let dir = TempDir::new("recsafe");
@@ -722,7 +724,9 @@ fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answ
     assert!(safe > 0 && safe < 200, "outside_design raised part way: {safe} safe-state commands");
     let (o, r) = replay(&file, &["--solver", "ipm"], &dir.join("r.json"));
     expect_success("replay of a safe-state latch", &o);
-    assert_eq!(r["safe_state_answers"].as_u64(), Some(safe), "{r}");
-    assert_eq!(r["compared"].as_u64(), Some(200 - safe), "{r}");
-    assert_eq!((&r["differing"], &r["verdict_mismatches"]), (&Value::from(0), &Value::from(0)), "{r}");
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {r}"));
+    assert!((1..=safe).contains(&n("safe_state_answers")), "{r}");
+    assert!((1..=200 - safe).contains(&n("compared")), "{r}");
+    assert_eq!(n("compared") + n("safe_state_answers") + n("open_loop_answers") + n("unanswered_states"), n("states") - n("final_states"), "every recorded state accounted for: {r}");
+    assert_eq!((n("differing"), n("verdict_mismatches")), (0, 0), "{r}");
 }
