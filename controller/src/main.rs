@@ -153,8 +153,8 @@ struct RunArgs {
     #[command(flatten)]
     law: LawArgs,
     /// Solve budget in ms, passed to the solver as its time limit (default:
-    /// controller.solve_budget_fraction x T in realtime, with --gain-update ahead 0.7 T more;
-    /// none in lockstep).
+    /// controller.solve_budget_fraction x T / --time-scale in realtime, with --gain-update
+    /// ahead 0.7 of that period more; none in lockstep).
     #[arg(long)]
     solve_budget_ms: Option<f64>,
     /// How to wait for state samples.

@@ -586,7 +586,7 @@ impl<'a> Session<'a> {
             // gain update ahead solves the next step's problem here, with this answer out,
             // within the next answer's window
             let sent = shared::model::Input::new(self.last_u[0], self.last_u[1]);
-            let next_by = self.schedule.as_ref().and_then(|s| s.answer_by_ns(sample.seq + 1, ANSWER_GUARD_PERIODS));
+            let next_by = answer_by.and(self.schedule.as_ref()).and_then(|s| s.answer_by_ns(sample.seq + 1, ANSWER_GUARD_PERIODS));
             let law = self.law.as_mut().expect("built at start");
             law.set_deadline(next_by.map(instant_at_mono_ns));
             law.after_answer(sample.plant_time_s, &z, &sent);
@@ -595,8 +595,12 @@ impl<'a> Session<'a> {
     }
 
     /// Realtime: places the plant's schedule with this accepted sample; returns the latest
-    /// time (CLOCK_MONOTONIC, ns) its answer is still useful.
+    /// time (CLOCK_MONOTONIC, ns) its answer is still useful. None for a lockstep sample (a
+    /// lockstep plant after a realtime one waits for its answer).
     fn place_answer_window(&mut self, sample: &StateSample, received_ns: u64) -> Option<u64> {
+        if sample.has(state_flags::LOCKSTEP) {
+            return None;
+        }
         let schedule = self.schedule.as_mut()?;
         if let Some(m) = schedule.observe(sample.plant_run_id, sample.seq, sample.send_mono_ns, received_ns) {
             eprintln!(

@@ -2,43 +2,54 @@
 //! be bounded by the time its answer is still useful instead of by a budget counted from its
 //! own start (which lets the work of one late step push the next answers late too).
 //!
-//! The plant's period k starts at `t0 + k P` (P = T / time scale) and it waits for the answer
-//! until the next start minus its margin (docs/contract.md 4.2: a tenth of the period, at most
-//! 1 ms). A sample arrives at its period's start plus a delay that is never negative (the
-//! plant's wake-up, the transport, this process's wake-up), so the least of `arrival - seq P`
-//! over recent samples places `t0` (late by the smallest delay seen). Pure: samples in,
-//! times out; no clock is read here.
+//! The plant's period k starts at `t0 + k P` and it waits for the answer until the next start
+//! minus its margin (docs/contract.md 4.2: a tenth of the period, at most 1 ms). Every stamp
+//! is late by a delay that is never negative (the plant's wake-up; for arrivals also the
+//! transport and this process's wake-up), so the least delayed samples lie on the schedule:
+//! P is the slope between the least delayed send stamps of the run's first samples and of its
+//! latest ones (the assumed P, T over the time scale, until they are far enough apart), and
+//! t0 the least of `arrival - seq P` over the latest arrivals. One late stamp, at the start
+//! or now, moves neither. Pure: samples in, times out; no clock is read here.
 
 use heapless::Deque;
 
-/// Recent arrivals kept: the smallest delay among them places the schedule (a plant's clock
-/// may drift against this one; a short window follows it).
+/// Recent arrivals kept: the least delayed of them places t0 (a rig's clock may drift
+/// against this one; a short window follows it).
 const WINDOW: usize = 64;
-/// Samples of a plant run before its measured period is compared with the assumed one.
-const MEASURE_AFTER: u64 = 64;
-/// Measured and assumed periods further apart than this (relative) mean the assumed one is
-/// wrong (a `--time-scale` other than the plant's): the measured one is used from then on.
+/// Samples at the start of a run, and at its end, among which the least delayed send stamp
+/// is taken for the period.
+const ENDS: usize = 16;
+/// Periods between the two ends before the measured period replaces the assumed one.
+const MEASURE_SPAN: u64 = 32;
+/// Measured and assumed periods further apart than this (relative) are said once per plant
+/// run: the assumed one (`--time-scale`) is wrong.
 const MISMATCH: f64 = 0.05;
 
-/// The plant's answer windows, from its samples' sequence numbers and arrival times.
+/// The plant's answer windows, from its samples' sequence numbers and stamps.
 #[derive(Debug, Clone)]
 pub struct PlantSchedule {
     assumed_period_ns: f64,
     period_ns: f64,
     plant_run_id: Option<u64>,
-    /// (seq, send stamp) of the plant run's first sample: the span the period is measured on.
-    first: (u64, u64),
     last_seq: u64,
+    /// (seq, send stamp) of the run's first samples, and of its latest ones.
+    first_sends: Deque<(u64, u64), ENDS>,
+    latest_sends: Deque<(u64, u64), ENDS>,
     /// (seq, arrival) of recent samples.
-    recent: Deque<(u64, u64), WINDOW>,
+    arrivals: Deque<(u64, u64), WINDOW>,
     mismatch_reported: bool,
 }
 
-/// What [`PlantSchedule::observe`] found worth saying once.
+/// What [`PlantSchedule::observe`] found worth saying once per plant run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PeriodMismatch {
     pub assumed_ms: f64,
     pub measured_ms: f64,
+}
+
+/// The sample of `points` least delayed against a schedule of period `p`.
+fn least_delayed(points: &Deque<(u64, u64), ENDS>, p: f64) -> Option<(u64, u64)> {
+    points.iter().copied().min_by(|a, b| (a.1 as f64 - a.0 as f64 * p).total_cmp(&(b.1 as f64 - b.0 as f64 * p)))
 }
 
 impl PlantSchedule {
@@ -48,45 +59,49 @@ impl PlantSchedule {
             assumed_period_ns: period_ns,
             period_ns,
             plant_run_id: None,
-            first: (0, 0),
             last_seq: 0,
-            recent: Deque::new(),
+            first_sends: Deque::new(),
+            latest_sends: Deque::new(),
+            arrivals: Deque::new(),
             mismatch_reported: false,
         }
     }
 
     /// One accepted sample: its plant run, sequence number, send stamp (the plant's clock) and
     /// arrival (this process's clock). A new plant run starts the schedule again. Returns the
-    /// mismatch between the assumed and the measured period the first time it is seen.
+    /// mismatch between the assumed and the measured period the first time a run shows it.
     pub fn observe(&mut self, plant_run_id: u64, seq: u64, send_ns: u64, arrival_ns: u64) -> Option<PeriodMismatch> {
         if self.plant_run_id != Some(plant_run_id) || seq < self.last_seq {
-            self.plant_run_id = Some(plant_run_id);
-            self.first = (seq, send_ns);
-            self.recent.clear();
-            self.period_ns = self.assumed_period_ns;
+            *self = PlantSchedule { plant_run_id: Some(plant_run_id), ..PlantSchedule::new(self.assumed_period_ns) };
         }
         self.last_seq = seq;
-        if self.recent.is_full() {
-            self.recent.pop_front();
+        if !self.first_sends.is_full() {
+            let _ = self.first_sends.push_back((seq, send_ns));
         }
-        let _ = self.recent.push_back((seq, arrival_ns));
-        let span = seq - self.first.0;
-        if span < MEASURE_AFTER || send_ns <= self.first.1 {
+        if self.latest_sends.is_full() {
+            self.latest_sends.pop_front();
+        }
+        let _ = self.latest_sends.push_back((seq, send_ns));
+        if self.arrivals.is_full() {
+            self.arrivals.pop_front();
+        }
+        let _ = self.arrivals.push_back((seq, arrival_ns));
+        let (Some(a), Some(b)) = (least_delayed(&self.first_sends, self.period_ns), least_delayed(&self.latest_sends, self.period_ns)) else {
+            return None;
+        };
+        if b.0 < a.0 + MEASURE_SPAN || b.1 <= a.1 {
             return None;
         }
-        // the plant's own stamps over the whole run: their delays do not add up
-        let measured = (send_ns - self.first.1) as f64 / span as f64;
-        if (measured / self.assumed_period_ns - 1.0).abs() <= MISMATCH {
+        self.period_ns = (b.1 - a.1) as f64 / (b.0 - a.0) as f64;
+        let off = (self.period_ns / self.assumed_period_ns - 1.0).abs() > MISMATCH;
+        if !off || std::mem::replace(&mut self.mismatch_reported, true) {
             return None;
         }
-        self.period_ns = measured;
-        if std::mem::replace(&mut self.mismatch_reported, true) {
-            return None;
-        }
-        Some(PeriodMismatch { assumed_ms: self.assumed_period_ns / 1e6, measured_ms: measured / 1e6 })
+        Some(PeriodMismatch { assumed_ms: self.assumed_period_ns / 1e6, measured_ms: self.period_ns / 1e6 })
     }
 
-    /// The period in use (ns): the assumed one, or the measured one after a mismatch.
+    /// The period in use (ns): the assumed one until the run's stamps span enough periods,
+    /// then the measured one.
     pub fn period_ns(&self) -> f64 {
         self.period_ns
     }
@@ -97,7 +112,7 @@ impl PlantSchedule {
     pub fn answer_by_ns(&self, seq: u64, guard: f64) -> Option<u64> {
         let p = self.period_ns;
         // t0 + (smallest delay): the least of arrival - seq P
-        let t0 = self.recent.iter().map(|&(k, at)| at as f64 - k as f64 * p).min_by(f64::total_cmp)?;
+        let t0 = self.arrivals.iter().map(|&(k, at)| at as f64 - k as f64 * p).min_by(f64::total_cmp)?;
         let plant_margin = (0.1 * p).min(1e6);
         let by = t0 + (seq as f64 + 1.0) * p - plant_margin - guard * p;
         Some(by.max(0.0) as u64)
@@ -149,24 +164,54 @@ mod tests {
     }
 
     #[test]
-    fn a_new_plant_run_starts_again_and_a_wrong_period_is_measured_and_said_once() {
+    fn a_new_plant_run_starts_again_and_a_wrong_period_is_measured_and_said_once_per_run() {
         let mut s = PlantSchedule::new(10.0 * MS);
         feed(&mut s, 1, 0..100, 10.0 * MS, 0);
-        // a restarted plant runs at 1 ms, not at the assumed 10 ms
-        let t0 = 2_000_000_000;
-        let mut said = Vec::new();
-        for k in 0..200u64 {
-            let start = t0 + k * 1_000_000;
-            if let Some(m) = s.observe(2, k, start + 2_000, start + 10_000) {
-                said.push((k, m));
+        // restarted plants run at 1 ms, not at the assumed 10 ms: each run says so once
+        for (run, t0) in [(2u64, 2_000_000_000u64), (3, 3_000_000_000)] {
+            let mut said = Vec::new();
+            for k in 0..200u64 {
+                let start = t0 + k * 1_000_000;
+                if let Some(m) = s.observe(run, k, start + 2_000, start + 10_000) {
+                    said.push((k, m));
+                }
             }
+            assert_eq!(said.len(), 1, "run {run}: {said:?}");
+            let (k, m) = said[0];
+            assert!(k < 64, "said at step {k}");
+            assert!((m.assumed_ms - 10.0).abs() < 1e-9 && (m.measured_ms - 1.0).abs() < 1e-6, "{m:?}");
+            assert!((s.period_ns() - 1.0 * MS).abs() < 1.0);
+            let by = s.answer_by_ns(200, 0.1).unwrap();
+            assert!(by.abs_diff(t0 + 200 * 1_000_000 + 10_000 + 800_000) <= 1, "{by}");
         }
-        assert_eq!(said.len(), 1, "{said:?}");
-        let (k, m) = said[0];
-        assert_eq!(k, MEASURE_AFTER);
-        assert!((m.assumed_ms - 10.0).abs() < 1e-9 && (m.measured_ms - 1.0).abs() < 1e-6, "{m:?}");
-        assert!((s.period_ns() - 1.0 * MS).abs() < 1.0);
-        let by = s.answer_by_ns(200, 0.1).unwrap();
-        assert_eq!(by, t0 + 200 * 1_000_000 + 10_000 + 800_000);
+    }
+
+    #[test]
+    fn a_period_slightly_off_the_assumed_one_is_followed_not_left_to_move_the_window() {
+        // the time scale says 1 ms; the plant runs at 1.01 ms (and at 0.995 ms): no mismatch
+        // to say, but the window must still be where the plant's is, not 64 x 1 % early
+        for true_ms in [1.01, 0.995] {
+            let mut s = PlantSchedule::new(1.0 * MS);
+            let t0 = 7_000_000_000;
+            feed(&mut s, 1, 0..500, true_ms * MS, t0);
+            let by = s.answer_by_ns(500, 0.1).unwrap() as f64;
+            let exact = t0 as f64 + 500.0 * true_ms * MS + 0.8 * true_ms * MS;
+            assert!((by - exact).abs() <= 10_000.0, "{true_ms} ms: {} us off", (by - exact) / 1e3);
+        }
+    }
+
+    #[test]
+    fn one_late_stamp_at_the_start_or_later_does_not_change_the_period() {
+        for late_seq in [0u64, 64] {
+            let mut s = PlantSchedule::new(1.0 * MS);
+            let t0 = 9_000_000_000;
+            for k in 0..300u64 {
+                let start = t0 + k * 1_000_000;
+                // that state is published 50 ms late
+                let late = if k == late_seq { 50_000_000 } else { 0 };
+                assert_eq!(s.observe(4, k, start + 2_000 + late, start + 20_000 + late), None, "late stamp at {late_seq}, step {k}");
+            }
+            assert!((s.period_ns() - 1.0 * MS).abs() < 1.0, "{}", s.period_ns());
+        }
     }
 }

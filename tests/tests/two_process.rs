@@ -322,8 +322,10 @@ fn realtime_at_time_scale_10_converges_and_reports_timing() {
     check_stats("wakeup_jitter_us", &t["wakeup_jitter_us"], steps - skipped);
     check_stats("period_us", &t["period_us"], steps - skipped - 1);
     assert!((t["wall_period_us"].as_f64().unwrap() - 10_000.0).abs() < 1e-6);
-    // the controller was told the time scale: the answer windows are placed on 10 ms periods
-    assert_eq!(read_json(&dir.join("controller/summary.json"))["plant_period_ms"], 10.0);
+    // the controller was told the time scale, and the plant's stamps agree: the answer
+    // windows are placed on 10 ms periods
+    let period = read_json(&dir.join("controller/summary.json"))["plant_period_ms"].as_f64().unwrap();
+    assert!((period - 10.0).abs() < 0.01, "{period} ms");
     for name in ["solve_us", "step_us", "round_trip_us", "wakeup_jitter_us", "period_us"] {
         assert!(dir.join(format!("{name}.hist.txt")).is_file(), "{name}.hist.txt");
         assert!(dir.join(format!("{name}_hist.png")).is_file(), "{name}_hist.png");

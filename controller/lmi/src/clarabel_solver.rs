@@ -169,7 +169,14 @@ impl ClarabelSolver {
         let rebuilt = self.prepare(data);
         let conic = self.conic.as_ref().unwrap();
         let q: Vec<f64> = self.lmi.as_ref().unwrap().c.to_vec();
-        let must_setup = !self.reuse || rebuilt || self.solver.is_none() || self.solver_time_limit != time_limit;
+        let mut must_setup = !self.reuse || rebuilt || self.solver.is_none();
+        if !must_setup && self.solver_time_limit != time_limit {
+            // a realtime loop's limit changes every step (the plant's answer window): the
+            // settings are updated in place, not set up anew
+            let solver = self.solver.as_mut().unwrap();
+            must_setup = solver.update_settings(Self::settings(time_limit)).is_err();
+            self.solver_time_limit = time_limit;
+        }
         if must_setup {
             let p = CscMatrix::zeros((N_VARS, N_VARS));
             let solver = DefaultSolver::new(&p, &q, &conic.a, &conic.b, &conic.cones, Self::settings(time_limit))
