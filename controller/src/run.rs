@@ -608,6 +608,15 @@ impl<'a> Session<'a> {
                 m.measured_ms, m.assumed_ms, self.opts.time_scale
             );
             self.event("plant_period_mismatch", "", sample.seq, received_ns);
+            if self.opts.solve_budget.is_none() {
+                // the default budget is a fraction of the period: of the plant's
+                let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
+                self.budget = Some(Duration::from_secs_f64(fraction * m.measured_ms / 1e3));
+                if let Some(law) = self.law.as_mut() {
+                    law.set_budget(self.budget);
+                }
+                eprintln!("controller: default solve budget now {:.3} ms", fraction * m.measured_ms);
+            }
         }
         self.schedule.as_ref()?.answer_by_ns(sample.seq, ANSWER_GUARD_PERIODS)
     }

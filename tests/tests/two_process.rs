@@ -486,9 +486,13 @@ fn a_plant_running_at_another_rate_than_the_time_scale_says_is_measured_and_foll
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(stderr.matches("the plant's period is").count(), 1, "said once: {stderr}");
     assert!(stderr.contains("not the 100.000 ms of --time-scale 1"), "{stderr}");
+    assert!(stderr.contains("default solve budget now 9.0"), "{stderr}");
     let s = read_json(&dir.join("controller/summary.json"));
     let measured = s["plant_period_ms"].as_f64().unwrap();
     assert!((measured - 10.0).abs() < 0.1, "measured {measured} ms");
     assert!(s.to_string().contains("plant_period_mismatch"), "{s}");
+    // the budget of the end is the measured period's share (0.9 T)
+    let budget = s["solve_budget_ms"].as_f64().unwrap();
+    assert!((budget - 9.0).abs() < 0.1, "budget {budget} ms");
     assert_no_leftovers(&prefix);
 }
