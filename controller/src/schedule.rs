@@ -68,11 +68,14 @@ impl PlantSchedule {
     }
 
     /// One accepted sample: its plant run, sequence number, send stamp (the plant's clock) and
-    /// arrival (this process's clock). A new plant run starts the schedule again. Returns the
+    /// arrival (this process's clock). A new plant run starts the schedule again, from the
+    /// period in use. Returns the
     /// mismatch between the assumed and the measured period the first time a run shows it.
     pub fn observe(&mut self, plant_run_id: u64, seq: u64, send_ns: u64, arrival_ns: u64) -> Option<PeriodMismatch> {
         if self.plant_run_id != Some(plant_run_id) || seq < self.last_seq {
-            *self = PlantSchedule { plant_run_id: Some(plant_run_id), ..PlantSchedule::new(self.assumed_period_ns) };
+            // a restarted plant most likely runs at the rate last measured
+            let period_ns = self.period_ns;
+            *self = PlantSchedule { plant_run_id: Some(plant_run_id), period_ns, ..PlantSchedule::new(self.assumed_period_ns) };
         }
         self.last_seq = seq;
         if !self.first_sends.is_full() {
@@ -174,6 +177,11 @@ mod tests {
                 let start = t0 + k * 1_000_000;
                 if let Some(m) = s.observe(run, k, start + 2_000, start + 10_000) {
                     said.push((k, m));
+                }
+                if run == 3 && k == 5 {
+                    // before its own stamps span enough, a restarted plant's windows are placed
+                    // with the period last measured, not the assumed one
+                    assert_eq!(s.answer_by_ns(5, 0.1).unwrap(), t0 + 5 * 1_000_000 + 10_000 + 800_000);
                 }
             }
             assert_eq!(said.len(), 1, "run {run}: {said:?}");
