@@ -60,6 +60,9 @@ pub struct RunOptions {
     pub on_outside_design: OutsideDesignAction,
 }
 
+/// A change of the plant's period in use, relative, that the default budget follows.
+const PERIOD_CHANGE: f64 = 0.05;
+
 /// Of a period, what an answer needs after its solve ends (the check of a solution made
 /// ahead, publishing, the transport, a solver's last iteration past its limit): a solve is
 /// bounded to end this much before the plant's deadline.
@@ -263,6 +266,8 @@ struct Session<'a> {
     outside_safe: bool,
     /// Realtime: where the plant's answer windows fall (they bound the law's solves).
     schedule: Option<PlantSchedule>,
+    /// The plant period the default budget was taken from.
+    budget_period_ns: f64,
     /// The answer to the previous accepted sample was the law's (not a safe command).
     last_answer_from_law: bool,
 }
@@ -327,6 +332,7 @@ impl<'a> Session<'a> {
             assurance: AssuranceMonitor::new(config),
             outside_safe: false,
             schedule: None,
+            budget_period_ns: f64::NAN,
             last_answer_from_law: false,
         })
     }
@@ -345,6 +351,7 @@ impl<'a> Session<'a> {
         }
         if !lockstep {
             self.schedule = Some(PlantSchedule::new(wall_period_s * 1e9));
+            self.budget_period_ns = wall_period_s * 1e9;
         }
         if let Some(law) = self.law.as_mut() {
             law.set_budget(self.budget);
@@ -608,15 +615,17 @@ impl<'a> Session<'a> {
                 m.measured_ms, m.assumed_ms, self.opts.time_scale
             );
             self.event("plant_period_mismatch", "", sample.seq, received_ns);
-            if self.opts.solve_budget.is_none() {
-                // the default budget is a fraction of the period: of the plant's
-                let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
-                self.budget = Some(Duration::from_secs_f64(fraction * m.measured_ms / 1e3));
-                if let Some(law) = self.law.as_mut() {
-                    law.set_budget(self.budget);
-                }
-                eprintln!("controller: default solve budget now {:.3} ms", fraction * m.measured_ms);
+        }
+        let period_ns = self.schedule.as_ref()?.period_ns();
+        if self.opts.solve_budget.is_none() && (period_ns / self.budget_period_ns - 1.0).abs() > PERIOD_CHANGE {
+            // the default budget is a fraction of the plant's period, as measured
+            let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
+            self.budget = Some(Duration::from_secs_f64(fraction * period_ns / 1e9));
+            self.budget_period_ns = period_ns;
+            if let Some(law) = self.law.as_mut() {
+                law.set_budget(self.budget);
             }
+            eprintln!("controller: default solve budget now {:.3} ms (plant period {:.3} ms)", fraction * period_ns / 1e6, period_ns / 1e6);
         }
         self.schedule.as_ref()?.answer_by_ns(sample.seq, ANSWER_GUARD_PERIODS)
     }

@@ -16,6 +16,9 @@ use heapless::Deque;
 /// Recent arrivals kept: the least delayed of them places t0 (a rig's clock may drift
 /// against this one; a short window follows it).
 const WINDOW: usize = 64;
+/// Of them, those used while the period is not measured yet: an assumed period off by e
+/// moves t0 by up to e periods per arrival used.
+const WINDOW_UNMEASURED: usize = 4;
 /// Samples at the start of a run, and at its end, among which the least delayed send stamp
 /// is taken for the period.
 const ENDS: usize = 16;
@@ -38,6 +41,8 @@ pub struct PlantSchedule {
     /// (seq, arrival) of recent samples.
     arrivals: Deque<(u64, u64), WINDOW>,
     mismatch_reported: bool,
+    /// The period is this run's own (its stamps span enough periods).
+    measured: bool,
 }
 
 /// What [`PlantSchedule::observe`] found worth saying once per plant run.
@@ -64,6 +69,7 @@ impl PlantSchedule {
             latest_sends: Deque::new(),
             arrivals: Deque::new(),
             mismatch_reported: false,
+            measured: false,
         }
     }
 
@@ -96,6 +102,7 @@ impl PlantSchedule {
             return None;
         }
         self.period_ns = (b.1 - a.1) as f64 / (b.0 - a.0) as f64;
+        self.measured = true;
         let off = (self.period_ns / self.assumed_period_ns - 1.0).abs() > MISMATCH;
         if !off || std::mem::replace(&mut self.mismatch_reported, true) {
             return None;
@@ -114,8 +121,10 @@ impl PlantSchedule {
     /// sample.
     pub fn answer_by_ns(&self, seq: u64, guard: f64) -> Option<u64> {
         let p = self.period_ns;
-        // t0 + (smallest delay): the least of arrival - seq P
-        let t0 = self.arrivals.iter().map(|&(k, at)| at as f64 - k as f64 * p).min_by(f64::total_cmp)?;
+        // t0 + (smallest delay): the least of arrival - seq P, over the latest few arrivals
+        // while P is not this run's own
+        let used = if self.measured { WINDOW } else { WINDOW_UNMEASURED };
+        let t0 = self.arrivals.iter().rev().take(used).map(|&(k, at)| at as f64 - k as f64 * p).min_by(f64::total_cmp)?;
         let plant_margin = (0.1 * p).min(1e6);
         let by = t0 + (seq as f64 + 1.0) * p - plant_margin - guard * p;
         Some(by.max(0.0) as u64)
@@ -148,11 +157,12 @@ mod tests {
         let exact = t0 as f64 + 200.0 * MS + 0.8 * MS;
         // late by the smallest delay seen (5 us), never early
         assert!(by >= exact && by - exact <= 6_000.0, "{} us after the exact bound", (by - exact) / 1e3);
-        // a 100 ms period: the plant's margin is at most 1 ms
+        // a 100 ms period: the plant's margin is at most 1 ms (10 states: the period not yet
+        // measured, t0 from the latest 4, delays 16 us and more)
         let mut s = PlantSchedule::new(100.0 * MS);
         feed(&mut s, 1, 0..10, 100.0 * MS, t0);
-        let by = s.answer_by_ns(10, 0.0).unwrap() as f64;
-        assert!((by - (t0 as f64 + 1099.0 * MS)).abs() <= 6_000.0, "{by}");
+        let by = s.answer_by_ns(10, 0.0).unwrap() as f64 - (t0 as f64 + 1099.0 * MS);
+        assert!((0.0..=101_000.0).contains(&by), "{by}");
     }
 
     #[test]
@@ -201,10 +211,14 @@ mod tests {
         for true_ms in [1.01, 0.995] {
             let mut s = PlantSchedule::new(1.0 * MS);
             let t0 = 7_000_000_000;
-            feed(&mut s, 1, 0..500, true_ms * MS, t0);
-            let by = s.answer_by_ns(500, 0.1).unwrap() as f64;
-            let exact = t0 as f64 + 500.0 * true_ms * MS + 0.8 * true_ms * MS;
-            assert!((by - exact).abs() <= 10_000.0, "{true_ms} ms: {} us off", (by - exact) / 1e3);
+            for (upto, within_us) in [(30u64, 150.0), (500, 10.0)] {
+                // before the period is measured (30 states) the latest 4 arrivals place t0:
+                // off by at most 4 % of a period plus their least delay; after, by the delay
+                feed(&mut s, 1, if upto == 30 { 0..30 } else { 30..500 }, true_ms * MS, t0);
+                let by = s.answer_by_ns(upto, 0.1).unwrap() as f64;
+                let exact = t0 as f64 + upto as f64 * true_ms * MS + 0.8 * true_ms * MS;
+                assert!((by - exact).abs() <= within_us * 1e3, "{true_ms} ms, {upto} states: {} us off", (by - exact) / 1e3);
+            }
         }
     }
 

@@ -622,6 +622,34 @@ fn a_time_limit_bounds_the_solve() {
     assert!(median_raw.iterations > 0, "it stopped before its first iteration");
 }
 
+/// clarabel looks at its time limit only after each iteration; the solver passes it on
+/// shortened by two of its longest mean iterations so far, so that a limited solve ends within
+/// the limit. The median of 11 solves judges it, as above.
+#[test]
+fn a_time_limit_bounds_the_clarabel_solve() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let data = random_instance(&mut rng, 4, Kind::Regular);
+    let mut clarabel = ClarabelSolver::new(true);
+    let mut timed = |limit: Option<Duration>| {
+        let t0 = Instant::now();
+        let raw = clarabel.solve(&data, limit);
+        (raw, t0.elapsed())
+    };
+    let mut full: Vec<(lmi::solver::RawSolve, Duration)> = (0..5).map(|_| timed(None)).collect();
+    full.sort_by_key(|f| f.1);
+    let (raw, took) = full[2];
+    assert!(matches!(raw.status, RawStatus::Solved | RawStatus::AlmostSolved), "{raw:?}");
+    assert!(raw.iterations >= 6, "{} iterations: too few to stop half way", raw.iterations);
+    let limit = took / 2;
+    let mut limited: Vec<(lmi::solver::RawSolve, Duration)> = (0..11).map(|_| timed(Some(limit))).collect();
+    limited.sort_by_key(|l| l.1);
+    let (median_raw, median) = limited[5];
+    // stopped by the limit (clarabel then reports MaxTime, or AlmostSolved when the last point
+    // meets its reduced tolerances)
+    assert!(median_raw.iterations < raw.iterations, "{median_raw:?} against a full solve of {} iterations", raw.iterations);
+    assert!(median < limit, "median limited solve {median:?} against the limit {limit:?} (full solve {took:?}, {} iterations)", raw.iterations);
+}
+
 /// A solve cut short by its time limit leaves the last solution as the next warm start: the
 /// solve after it is the one it would have been without the cut (same iterations, same
 /// point), not a cold start.

@@ -130,11 +130,14 @@ pub struct ClarabelSolver {
     conic: Option<ConicData>,
     solver: Option<DefaultSolver<f64>>,
     solver_time_limit: Option<Duration>,
+    /// The longest mean iteration of the solves so far: clarabel looks at its time limit
+    /// after each iteration, so a limit is passed on shortened by two of them.
+    longest_iteration: Duration,
 }
 
 impl ClarabelSolver {
     pub fn new(reuse: bool) -> ClarabelSolver {
-        ClarabelSolver { reuse, lmi: None, conic: None, solver: None, solver_time_limit: None }
+        ClarabelSolver { reuse, lmi: None, conic: None, solver: None, solver_time_limit: None, longest_iteration: Duration::ZERO }
     }
 
     fn settings(time_limit: Option<Duration>) -> DefaultSettings<f64> {
@@ -166,6 +169,8 @@ impl ClarabelSolver {
     }
 
     fn run(&mut self, data: &ProblemData, time_limit: Option<Duration>) -> Result<RawSolve, RawStatus> {
+        // so that the iteration running when the limit passes ends within it
+        let time_limit = time_limit.map(|l| l.saturating_sub(2 * self.longest_iteration));
         let rebuilt = self.prepare(data);
         let conic = self.conic.as_ref().unwrap();
         let q: Vec<f64> = self.lmi.as_ref().unwrap().c.to_vec();
@@ -189,8 +194,12 @@ impl ClarabelSolver {
             solver.update_b(&conic.b).map_err(|_| RawStatus::SetupFailed)?;
         }
         let solver = self.solver.as_mut().unwrap();
+        let started = std::time::Instant::now();
         solver.solve();
         let sol = &solver.solution;
+        if sol.iterations > 0 {
+            self.longest_iteration = self.longest_iteration.max(started.elapsed() / sol.iterations);
+        }
         let status = match sol.status {
             SolverStatus::Solved => RawStatus::Solved,
             SolverStatus::AlmostSolved => RawStatus::AlmostSolved,
