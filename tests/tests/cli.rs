@@ -313,3 +313,28 @@ fn a_negative_number_for_an_unsigned_option_is_refused_naming_the_option_in_ever
     expect_exit("rehearse --campaign-jobs without --campaign", &out, 2, &["--campaign"]);
     assert!(!dir.join("never").exists());
 }
+
+/// `controller run --law offline-table` without `--table` builds its table (seconds) before
+/// it runs: a bad `--out` is refused before that, within a second, and an unused `--out`
+/// folder the check made is gone again.
+#[test]
+fn controller_run_refuses_a_bad_out_before_building_its_table() {
+    let dir = TempDir::new("cli-table-out");
+    let file = dir.join("a-file");
+    std::fs::write(&file, "mine").unwrap();
+    let mut c = command("controller");
+    c.args(["run", "--law", "offline-table", "--prefix", &unique_prefix("cto"), "--plant-timeout-s", "1", "--out"]).arg(file.join("out"));
+    let t0 = Instant::now();
+    let o = c.output().unwrap();
+    let took = t0.elapsed();
+    expect_exit("controller run --law offline-table --out <under a file>", &o, 2, &["--out"]);
+    assert!(took < Duration::from_secs(1), "took {took:?} to refuse");
+    assert_eq!(std::fs::read(&file).unwrap(), b"mine");
+    // a good --out: the check leaves nothing; the run's own claim makes the folder
+    let fresh = dir.join("fresh");
+    let mut c = command("controller");
+    c.args(["run", "--law", "offline-table", "--prefix", &unique_prefix("cto"), "--plant-timeout-s", "0.2", "--out"]).arg(&fresh);
+    let o = c.output().unwrap();
+    assert_eq!(o.status.code(), Some(3), "no plant: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(fresh.join("summary.json").is_file());
+}

@@ -44,6 +44,16 @@ impl RunsArgs {
         Ok(())
     }
 
+    /// Checks that `out` (`--out`) could be claimed now and gives it up at once, leaving it as
+    /// it was: for a process with slow work before its claim, so that a bad `--out` is refused
+    /// within a second. A new folder under `--out-root` is made by the claim alone.
+    pub fn check_claimable(&self, out: &Path, role: Role) -> Result<(), OutputError> {
+        if self.out_root.is_none() {
+            OutDir::claim_unannounced("--out", out, role)?.abandon();
+        }
+        Ok(())
+    }
+
     /// Claims `out` (`--out`), or a new run folder under `--out-root`. Removed old runs are
     /// reported on stderr.
     pub fn claim(&self, out: &Path, role: Role) -> Result<OutDir, OutputError> {
