@@ -486,7 +486,14 @@ fn a_plant_running_at_another_rate_than_the_time_scale_says_is_measured_and_foll
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(stderr.matches("the plant's period is").count(), 1, "said once: {stderr}");
     assert!(stderr.contains("not the 100.000 ms of --time-scale 1"), "{stderr}");
-    assert!(stderr.contains("default solve budget now 9.0"), "{stderr}");
+    // the default budget follows: 0.9 of the measured period (9.99x ms, the stamps' delays)
+    let said_budget: f64 = stderr
+        .split("default solve budget now ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|ms| ms.parse().ok())
+        .unwrap_or_else(|| panic!("no new budget said: {stderr}"));
+    assert!((said_budget - 9.0).abs() < 0.09, "said budget {said_budget} ms: {stderr}");
     let s = read_json(&dir.join("controller/summary.json"));
     let measured = s["plant_period_ms"].as_f64().unwrap();
     assert!((measured - 10.0).abs() < 0.1, "measured {measured} ms");
