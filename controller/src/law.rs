@@ -79,18 +79,17 @@ impl ControlOutput {
     /// no gain (`u_d` the reference's feed-forward at the step).
     pub fn not_solved(z: &State, reference: &ReferencePoint, u_d: Input, (u, clipped): (Input, bool)) -> ControlOutput {
         ControlOutput {
-            u: u_d,
-            u_e: Input::zeros(),
+            u,
+            u_e: u - u_d,
             u_d,
             e_world: world_error(z, &reference.z),
             gamma: None,
             status: SolveStatus::NotSolved,
-            gain_source: GainSource::None,
+            gain_source: GainSource::SafeState,
             solve_time: Duration::ZERO,
             iterations: 0,
-            input_clamped: false,
+            input_clamped: clipped,
         }
-        .with_safe_command(u, clipped)
     }
 
     /// This step as sent when the safe-state command `u` (`clipped` to the input bound, or

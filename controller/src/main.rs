@@ -322,11 +322,12 @@ fn run_controller(args: RunArgs) -> ExitCode {
     }
     // building the ellipsoid table (offline-table without --table) takes seconds: a bad --out
     // is refused first (otherwise the role is checked before the folder, as the plant does)
-    let builds_table = args.law.law == LawKind::OfflineTable && args.law.table.is_none();
-    if let Err(e) = if builds_table { args.runs.check_claimable(&args.out, runtime::files::Role::Controller) } else { Ok(()) } {
-        let e = run::RunError::OutDir(e);
-        eprintln!("controller run: {e}");
-        return ExitCode::from(e.exit_code());
+    if args.law.law == LawKind::OfflineTable && args.law.table.is_none() {
+        if let Err(e) = args.runs.check_claimable(&args.out, runtime::files::Role::Controller) {
+            let e = run::RunError::OutDir(e);
+            eprintln!("controller run: {e}");
+            return ExitCode::from(e.exit_code());
+        }
     }
     let law = match args.law.prepare(&config) {
         Ok(l) => l,

@@ -337,6 +337,12 @@ impl<'a> Session<'a> {
         })
     }
 
+    /// The realtime solve budget when none is given: the gain update's fraction of the
+    /// plant's wall-clock period.
+    fn default_budget(&self, period_ns: f64) -> Duration {
+        Duration::from_secs_f64(self.config.controller.budget_fraction(self.opts.law.gain_update) * period_ns / 1e9)
+    }
+
     /// On the first sample: its LOCKSTEP flag decides the default budget.
     fn connect(&mut self, sample: &StateSample) {
         if self.mode != "unknown" {
@@ -344,14 +350,13 @@ impl<'a> Session<'a> {
         }
         let lockstep = sample.has(state_flags::LOCKSTEP);
         self.mode = if lockstep { "lockstep" } else { "realtime" };
-        let wall_period_s = self.config.simulation.period_s / self.opts.time_scale;
+        let wall_period_ns = self.config.simulation.period_s / self.opts.time_scale * 1e9;
         if self.budget.is_none() && !lockstep {
-            let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
-            self.budget = Some(Duration::from_secs_f64(fraction * wall_period_s));
+            self.budget = Some(self.default_budget(wall_period_ns));
         }
         if !lockstep {
-            self.schedule = Some(PlantSchedule::new(wall_period_s * 1e9));
-            self.budget_period_ns = wall_period_s * 1e9;
+            self.schedule = Some(PlantSchedule::new(wall_period_ns));
+            self.budget_period_ns = wall_period_ns;
         }
         if let Some(law) = self.law.as_mut() {
             law.set_budget(self.budget);
@@ -619,13 +624,13 @@ impl<'a> Session<'a> {
         let period_ns = self.schedule.as_ref()?.period_ns();
         if self.opts.solve_budget.is_none() && (period_ns / self.budget_period_ns - 1.0).abs() > PERIOD_CHANGE {
             // the default budget is a fraction of the plant's period, as measured
-            let fraction = self.config.controller.budget_fraction(self.opts.law.gain_update);
-            self.budget = Some(Duration::from_secs_f64(fraction * period_ns / 1e9));
+            let budget = self.default_budget(period_ns);
+            self.budget = Some(budget);
             self.budget_period_ns = period_ns;
             if let Some(law) = self.law.as_mut() {
                 law.set_budget(self.budget);
             }
-            eprintln!("controller: default solve budget now {:.3} ms (plant period {:.3} ms)", fraction * period_ns / 1e6, period_ns / 1e6);
+            eprintln!("controller: default solve budget now {:.3} ms (plant period {:.3} ms)", budget.as_secs_f64() * 1e3, period_ns / 1e6);
         }
         self.schedule.as_ref()?.answer_by_ns(sample.seq, ANSWER_GUARD_PERIODS)
     }
