@@ -320,6 +320,8 @@ fn run_controller(args: RunArgs) -> ExitCode {
         eprintln!("controller run: {e}");
         return ExitCode::from(2);
     }
+    // a stop during the table's build ends it (LawError::exit_code), before anything is written
+    runtime::signals::install();
     // building the ellipsoid table (offline-table without --table) takes seconds: a bad --out
     // is refused first (otherwise the role is checked before the folder, as the plant does)
     if args.law.law == LawKind::OfflineTable && args.law.table.is_none() {
@@ -333,7 +335,7 @@ fn run_controller(args: RunArgs) -> ExitCode {
         Ok(l) => l,
         Err(e) => {
             eprintln!("controller run: {e}");
-            return ExitCode::from(2);
+            return ExitCode::from(e.exit_code());
         }
     };
     let opts = run::RunOptions {
@@ -453,6 +455,8 @@ fn check_replaceable(path: &Path, what: &str, is_ours: impl Fn(&serde_json::Valu
 }
 
 fn replay(args: ReplayArgs) -> ExitCode {
+    // a stop ends the replay at its next state (ReplayError::Stopped), or the table's build
+    runtime::signals::install();
     let prepared = (|| -> Result<_, String> {
         if let Some(out) = &args.out {
             check_replaceable(out, "replay report", |v| v.get("compared").is_some() && v.get("max_abs_du").is_some()).map_err(|e| e.to_string())?;
@@ -467,20 +471,32 @@ fn replay(args: ReplayArgs) -> ExitCode {
             return Err(format!("--tolerance: {} must be finite and >= 0", args.tolerance));
         }
         let budget = args.solve_budget_ms.map(|ms| positive_seconds("--solve-budget-ms", ms / 1e3)).transpose().map_err(|e| e.to_string())?;
-        let law = args.law.prepare(&config).map_err(|e| e.to_string())?;
-        Ok((config, budget, law))
+        Ok((config, budget))
     })();
-    let (config, solve_budget, law) = match prepared {
+    let (config, solve_budget) = match prepared {
         Ok(p) => p,
         Err(e) => {
             eprintln!("controller replay: {e}");
             return ExitCode::from(2);
         }
     };
-    // a stop ends the replay at its next state (ReplayError::Stopped)
-    runtime::signals::install();
+    // the recording before the law: the table law's build takes seconds
+    let recording = match controller::replay::read_recording(&args.file, &config) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("controller replay: {e}");
+            return ExitCode::from(e.exit_code());
+        }
+    };
+    let law = match args.law.prepare(&config) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("controller replay: {e}");
+            return ExitCode::from(e.exit_code());
+        }
+    };
     let opts = controller::replay::ReplayOptions { file: args.file.clone(), law, seed: !args.no_seed, solve_budget, tolerance: args.tolerance };
-    let report = match controller::replay::replay(&config, &opts) {
+    let report = match controller::replay::replay(&config, &recording, &opts) {
         Ok(r) => r,
         Err(e) => {
             eprintln!("controller replay: {e}");
@@ -513,13 +529,18 @@ fn build_table(args: TableArgs) -> ExitCode {
     let spec = controller::law::model_spec(&config, config.controller.formulation, config.controller.vertices);
     let levels = controller::table::TableOptions::from_config(&config, spec.formulation).levels;
     let meter = report::progress::Meter::new("controller table", "levels", levels as u64, report::progress::Display::for_stderr(args.quiet));
-    let built = controller::table::EllipsoidTable::build_for_config_reporting(&config, &spec, &mut |done, _| meter.set(done as u64, || "solving and nesting the ellipsoids".into()));
-    meter.finish("verified");
+    // a stop ends the build at its next level, nothing written
+    runtime::signals::install();
+    let built = controller::table::EllipsoidTable::build_for_config_reporting(&config, &spec, &mut |done, _| {
+        meter.set(done as u64, || "solving and nesting the ellipsoids".into());
+        runtime::signals::unless_stopped()
+    });
+    meter.finish(if built.is_ok() { "verified" } else { "not built" });
     let table = match built {
         Ok(t) => t,
         Err(e) => {
             eprintln!("controller table: {e}");
-            return ExitCode::from(2);
+            return ExitCode::from(LawError::Table(e).exit_code());
         }
     };
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -608,11 +629,21 @@ fn offline(args: OfflineArgs) -> ExitCode {
     }
     let pace = (args.law.gain_update == GainUpdate::Async)
         .then(|| std::time::Duration::from_secs_f64(config.simulation.period_s / args.time_scale));
+    // a stop ends the run at its next step, the finished cases written (run_offline), or the
+    // table's build (LawError::exit_code)
+    runtime::signals::install();
+    // the table's build takes seconds: a bad --out is refused first
+    if args.law.law == LawKind::OfflineTable && args.law.table.is_none() {
+        if let Err(e) = runtime::files::OutDir::claim_unannounced("--out", &args.out, runtime::files::Role::Offline).map(|claim| claim.abandon()) {
+            eprintln!("controller offline: {e}");
+            return ExitCode::from(2);
+        }
+    }
     let law = match args.law.prepare(&config) {
         Ok(l) => l,
         Err(e) => {
             eprintln!("controller offline: {e}");
-            return ExitCode::from(2);
+            return ExitCode::from(e.exit_code());
         }
     };
     let run = OfflineRun {
@@ -631,8 +662,6 @@ fn offline(args: OfflineArgs) -> ExitCode {
         config.simulation.duration_s,
         run.out.display()
     );
-    // a stop ends the run at its next step, the finished cases written (run_offline)
-    runtime::signals::install();
     match run_offline(&config, &run) {
         Ok(cases) => {
             print_summary(&cases);

@@ -39,6 +39,16 @@ pub enum LawError {
     Table(crate::table::TableError),
 }
 
+impl LawError {
+    /// 2 (bad input), or the stop signal's code when a signal ended the table's build.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            LawError::Table(crate::table::TableError::Stopped { .. }) => runtime::signals::exit_code(),
+            _ => 2,
+        }
+    }
+}
+
 /// Why `controller offline` stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum OfflineError {
@@ -113,7 +123,9 @@ impl LawChoice {
                 let table = match table_path {
                     Some(p) => crate::table::EllipsoidTable::load_for_config(p, config, &spec)
                         .map_err(|source| LawError::TableFile { path: p.to_path_buf(), source })?,
-                    None => crate::table::EllipsoidTable::build_for_config(config, &spec).map_err(LawError::Table)?,
+                    // a stop (signals installed by the caller) ends the seconds-long build
+                    None => crate::table::EllipsoidTable::build_for_config_reporting(config, &spec, &mut |_, _| runtime::signals::unless_stopped())
+                        .map_err(LawError::Table)?,
                 };
                 Some(table)
             }

@@ -145,10 +145,18 @@ fn abs_du(a: [f64; 2], b: [f64; 2]) -> f64 {
     a.iter().zip(b).map(|(x, y)| if x.to_bits() == y.to_bits() { 0.0 } else if x.is_finite() && y.is_finite() { (x - y).abs() } else { f64::INFINITY }).fold(0.0, f64::max)
 }
 
-/// Runs the replay. Equality per step: at tolerance 0 the same bits, else |du| <= tolerance.
-pub fn replay(config: &Config, opts: &ReplayOptions) -> Result<ReplayReport, ReplayError> {
-    let rec = Recording::read(&opts.file)?;
-    check_config(&opts.file, &rec, config)?;
+/// Reads the recording `file` and refuses it if its recorded configuration differs from
+/// `config`: done before the law is prepared (the table law's build takes seconds), so a bad
+/// file is refused at once.
+pub fn read_recording(file: &Path, config: &Config) -> Result<Recording, ReplayError> {
+    let rec = Recording::read(file)?;
+    check_config(file, &rec, config)?;
+    Ok(rec)
+}
+
+/// Runs the replay of `rec` ([`read_recording`] of `opts.file`). Equality per step: at
+/// tolerance 0 the same bits, else |du| <= tolerance.
+pub fn replay(config: &Config, rec: &Recording, opts: &ReplayOptions) -> Result<ReplayReport, ReplayError> {
     let mut answers: HashMap<(u64, u64), TorqueSample> = HashMap::with_capacity(rec.torques.len());
     for t in &rec.torques {
         answers.entry((t.sample.plant_run_id, t.sample.answers_seq)).or_insert(t.sample);

@@ -78,6 +78,7 @@ use lmi::formulation::{empty_problem, fill_problem, model_error, world_error, Mo
 use crate::law::{bound_input, ControlLaw, ControlOutput, GainSource};
 use lmi::problem::{q_index, verify, BlockLmi, LmiSolution, ProblemData, Vertex, MAX_VERTICES, N, N_VARS};
 use lmi::solver::SolveStatus;
+use runtime::signals::Stopped;
 
 /// Capacity of the table (levels).
 pub const MAX_ENTRIES: usize = 64;
@@ -106,6 +107,8 @@ pub enum TableError {
     SpecMismatch { field: &'static str, table: String, spec: String },
     Io(String),
     Format(String),
+    /// The build was stopped by its caller (`on_level`) after `levels` levels.
+    Stopped { levels: usize },
 }
 
 impl fmt::Display for TableError {
@@ -128,6 +131,7 @@ impl fmt::Display for TableError {
             ),
             TableError::Io(m) => write!(f, "ellipsoid table file: {m}"),
             TableError::Format(m) => write!(f, "ellipsoid table file format: {m}"),
+            TableError::Stopped { levels } => write!(f, "ellipsoid table: stopped after {levels} level(s), nothing written"),
         }
     }
 }
@@ -446,11 +450,18 @@ fn symmetrize(m: &Matrix5<f64>) -> Matrix5<f64> {
 impl EllipsoidTable {
     /// Solves the N level SDPs in order and verifies every entry.
     pub fn build(spec: &ModelSpec, reference: &TableReference, options: &TableOptions) -> Result<EllipsoidTable, TableError> {
-        Self::build_reporting(spec, reference, options, &mut |_, _| {})
+        Self::build_reporting(spec, reference, options, &mut |_, _| Ok(()))
     }
 
-    /// [`Self::build`], telling `on_level(solved, levels)` after each level (live status).
-    pub fn build_reporting(spec: &ModelSpec, reference: &TableReference, options: &TableOptions, on_level: &mut dyn FnMut(usize, usize)) -> Result<EllipsoidTable, TableError> {
+    /// [`Self::build`], telling `on_level(solved, levels)` after each level (live status);
+    /// `on_level` returning `Stopped` ends the build with [`TableError::Stopped`] (a stop
+    /// signal: the build takes seconds, a stop should not).
+    pub fn build_reporting(
+        spec: &ModelSpec,
+        reference: &TableReference,
+        options: &TableOptions,
+        on_level: &mut dyn FnMut(usize, usize) -> Result<(), Stopped>,
+    ) -> Result<EllipsoidTable, TableError> {
         let start = Instant::now();
         let model = Model::new(spec, reference, options)?;
         let mut solutions: Vec<(f64, LmiSolution)> = Vec::with_capacity(options.levels);
@@ -462,7 +473,9 @@ impl EllipsoidTable {
             let s2 = s * s;
             let sol = LmiSolution { q: symmetrize(&(scaled.q * s2)), y: scaled.y * s2, gamma: scaled.gamma * s2 };
             solutions.push((s, sol));
-            on_level(level + 1, options.levels);
+            if on_level(level + 1, options.levels).is_err() {
+                return Err(TableError::Stopped { levels: level + 1 });
+            }
         }
         let entries = check_entries(&model, options, &solutions)?;
         Ok(EllipsoidTable { key: SpecKey::of(spec), reference: *reference, options: options.clone(), entries, build_time: start.elapsed() })
@@ -471,11 +484,11 @@ impl EllipsoidTable {
     /// The table for a configuration: its reference (must have constant velocities) and
     /// [`TableOptions::from_config`]. What `controller table --out FILE` builds.
     pub fn build_for_config(config: &Config, spec: &ModelSpec) -> Result<EllipsoidTable, TableError> {
-        Self::build_for_config_reporting(config, spec, &mut |_, _| {})
+        Self::build_for_config_reporting(config, spec, &mut |_, _| Ok(()))
     }
 
     /// [`Self::build_for_config`] with [`Self::build_reporting`]'s `on_level`.
-    pub fn build_for_config_reporting(config: &Config, spec: &ModelSpec, on_level: &mut dyn FnMut(usize, usize)) -> Result<EllipsoidTable, TableError> {
+    pub fn build_for_config_reporting(config: &Config, spec: &ModelSpec, on_level: &mut dyn FnMut(usize, usize) -> Result<(), Stopped>) -> Result<EllipsoidTable, TableError> {
         let reference = config_reference(config)?;
         EllipsoidTable::build_reporting(spec, &reference, &TableOptions::from_config(config, spec.formulation), on_level)
     }

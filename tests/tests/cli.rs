@@ -338,3 +338,54 @@ fn controller_run_refuses_a_bad_out_before_building_its_table() {
     assert_eq!(o.status.code(), Some(3), "no plant: {}", String::from_utf8_lossy(&o.stderr));
     assert!(fresh.join("summary.json").is_file());
 }
+
+/// The ellipsoid table's build takes seconds (32 levels, about 0.1 s each here): a stop
+/// during it ends `controller table`, `run --law offline-table` and `offline --law
+/// offline-table` within a second with the signal's exit code and nothing written; before
+/// it, the offline run refuses a bad `--out` as the controller does, and replay a bad file.
+#[test]
+fn a_stop_during_the_tables_build_ends_it_within_a_second_with_nothing_written() {
+    let dir = TempDir::new("cli-table-stop");
+    let file = dir.join("a-file");
+    std::fs::write(&file, "mine").unwrap();
+    let mut c = command("controller");
+    c.args(["offline", "--law", "offline-table", "--out"]).arg(file.join("out"));
+    let t0 = Instant::now();
+    let o = c.output().unwrap();
+    expect_exit("controller offline --law offline-table --out <under a file>", &o, 2, &["--out"]);
+    assert!(t0.elapsed() < Duration::from_secs(1), "took {:?} to refuse", t0.elapsed());
+    assert_eq!(std::fs::read(&file).unwrap(), b"mine");
+    // the recording is read before the table law is prepared
+    let mut c = command("controller");
+    c.args(["replay", "--law", "offline-table"]).arg(dir.join("no-such.mcap"));
+    let t0 = Instant::now();
+    let o = c.output().unwrap();
+    expect_exit("controller replay --law offline-table <missing file>", &o, 2, &["no-such.mcap"]);
+    assert!(t0.elapsed() < Duration::from_secs(1), "took {:?} to refuse", t0.elapsed());
+
+    let table = dir.join("table.json");
+    let (run_out, offline_out) = (dir.join("run"), dir.join("offline"));
+    let cases: [(&str, Vec<std::ffi::OsString>); 3] = [
+        ("controller table", vec!["table".into(), "--quiet".into(), "--out".into(), table.clone().into()]),
+        (
+            "controller run --law offline-table",
+            vec!["run".into(), "--law".into(), "offline-table".into(), "--prefix".into(), unique_prefix("cts").into(), "--out".into(), run_out.clone().into()],
+        ),
+        ("controller offline --law offline-table", vec!["offline".into(), "--law".into(), "offline-table".into(), "--quiet".into(), "--out".into(), offline_out.clone().into()]),
+    ];
+    for (name, args) in cases {
+        let mut c = command("controller");
+        c.args(&args);
+        let mut p = testkit::Proc::spawn(name, c);
+        // from here the build is under way (its handler is installed just before it)
+        p.wait_for_signal_handler(libc::SIGTERM, Duration::from_secs(10));
+        p.signal(libc::SIGTERM);
+        let t0 = Instant::now();
+        let o = p.finish();
+        let took = t0.elapsed();
+        expect_exit(name, &o, 143, &["stopped"]);
+        assert!(took < Duration::from_secs(1), "{name}: ended {took:?} after the stop");
+    }
+    assert!(!table.exists(), "controller table wrote its file after a stop");
+    assert!(!run_out.exists() && !offline_out.exists(), "a stopped build left its --out folder");
+}
