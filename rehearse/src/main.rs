@@ -306,6 +306,15 @@ impl<'a> SetUp<'a> {
         if ctl_prefix != plant_prefix {
             ipcs.push(ipc_of(&ctl_prefix)?);
         }
+        // a prefix a live plant or controller uses is refused before anything starts: its own
+        // plant (controller) would be refused there, but the other role would join the
+        // foreign loop (a rig's plant driven, or a live controller used up)
+        for ipc in &ipcs {
+            let live = runtime::ipc::live_roles(ipc).map_err(|e| bad(format!("--prefix: {e}")))?;
+            if let Some(role) = [(live.plant, "plant"), (live.controller, "controller")].into_iter().find_map(|(held, role)| held.then_some(role)) {
+                return Err(bad(format!("--prefix: {}", runtime::ipc::IpcError::RoleTaken { role, prefix: ipc.prefix.clone() })));
+            }
+        }
         // Claimed before anything in it is removed or written: a second rehearsal on the same
         // --out is refused instead of deleting the live one's records.
         let out_claim = outputs::claim(cli)?;

@@ -176,6 +176,46 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
     assert_outputs_parseable(dir.path());
 }
 
+/// `rehearse` starts both roles: on a prefix a live plant (or controller) of someone else
+/// uses, its own plant would be refused, but its controller would drive the foreign plant (a
+/// rig) or its plant use up the foreign controller. It refuses such a prefix before it starts
+/// anything, and the foreign process goes on waiting for its own peer, untouched.
+#[test]
+fn rehearse_refuses_a_prefix_a_foreign_plant_or_controller_uses_before_starting_anything() {
+    let dir = TempDir::new("rhfor");
+    let (plant_prefix, ctl_prefix) = (unique_prefix("rhfp"), unique_prefix("rhfc"));
+    let (pout, cout) = (dir.join("foreign-plant"), dir.join("foreign-controller"));
+    let plant = Proc::spawn("foreign plant", plant_cmd(&plant_prefix, &pout, &["--controller-timeout-s", "120"]));
+    let ctl = Proc::spawn("foreign controller", controller_cmd(&ctl_prefix, &cout, &["--plant-timeout-s", "120"]));
+    for (prefix, plant_side) in [(&plant_prefix, true), (&ctl_prefix, false)] {
+        let cfg = IpcConfig::new(prefix).unwrap();
+        let t0 = Instant::now();
+        while !runtime::ipc::live_roles(&cfg).is_ok_and(|live| if plant_side { live.plant } else { live.controller }) {
+            assert!(t0.elapsed() < Duration::from_secs(60), "the foreign process on {prefix} never came up");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    for (prefix, role, start) in [(&plant_prefix, "plant", "plant-first"), (&plant_prefix, "plant", "controller-first"), (&ctl_prefix, "controller", "plant-first")] {
+        let out = dir.join(format!("rehearse-{role}-{start}"));
+        let mut c = command("rehearse");
+        c.args(["--prefix", prefix, "--start", start, "--duration", "1", "--no-plots", "--quiet", "--out"]).arg(&out);
+        let t0 = Instant::now();
+        let o = run("rehearse", c);
+        expect_exit(&format!("rehearse on a foreign {role}'s prefix ({start})"), &o, 2, &["--prefix", &format!("live {role}")]);
+        assert!(t0.elapsed() < PROMPTLY, "refused after {:?}", t0.elapsed());
+        assert!(!out.exists(), "{}: made before the refusal", out.display());
+    }
+    // both foreign processes still wait for their own peer: no step ran, nothing was lost
+    plant.signal(libc::SIGINT);
+    ctl.signal(libc::SIGINT);
+    let (po, co) = (plant.finish(), ctl.finish());
+    assert_eq!(po.status.code(), Some(130), "the foreign plant: {}", stderr(&po));
+    assert_eq!(co.status.code(), Some(130), "the foreign controller: {}", stderr(&co));
+    assert!(stderr(&po).contains("while waiting for the controller"), "the foreign plant met a controller: {}", stderr(&po));
+    let rows = |p: &Path| std::fs::read_to_string(p).map_or(0, |t| t.lines().count().saturating_sub(1));
+    assert_eq!(rows(&cout.join("trajectory.csv")), 0, "the foreign controller answered a plant: {}", stderr(&co));
+}
+
 /// `controller offline` writes a folder per case under its --out: a case folder that is a live
 /// run's (here held by this test as a controller's), or a link, is refused like --out itself,
 /// and nothing in it changes. (Offline claimed only --out and rewrote the live trajectory.csv.)

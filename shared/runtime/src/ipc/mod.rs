@@ -108,7 +108,7 @@ mod services;
 mod tests;
 
 pub use endpoints::{ControllerEndpoint, PlantEndpoint};
-pub use observer::{Observed, ObserverEndpoint};
+pub use observer::{live_roles, LiveRoles, Observed, ObserverEndpoint};
 use scanner::cleanup_dead_nodes_forcing;
 use services::setup_err;
 

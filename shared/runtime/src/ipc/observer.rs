@@ -183,3 +183,24 @@ impl core::fmt::Debug for ObserverEndpoint {
         f.debug_struct("ObserverEndpoint").field("prefix", &self.names.prefix).finish()
     }
 }
+
+/// Which roles a live participant holds on a prefix now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LiveRoles {
+    /// Someone publishes states: a plant (any implementation of the contract, or a bridge).
+    pub plant: bool,
+    /// Someone publishes torques: a controller.
+    pub controller: bool,
+}
+
+/// The roles held on `cfg`'s prefix (dead participants cleaned up first, as a joining
+/// endpoint does), for a launcher that starts both roles itself: its own plant would be
+/// refused, but its controller would join a foreign plant's loop. The probe's node opens the
+/// two sample services and makes no port; services it created go with it.
+pub fn live_roles(cfg: &IpcConfig) -> Result<LiveRoles, IpcError> {
+    let (names, config) = prepare_domain(cfg)?;
+    let node = create_node(&config, &names, "probe")?;
+    let state = open_pubsub::<StateSample>(&node, &names.state, STATE_HISTORY)?;
+    let torque = open_pubsub::<TorqueSample>(&node, &names.torque, TORQUE_HISTORY)?;
+    Ok(LiveRoles { plant: state.dynamic_config().number_of_publishers() > 0, controller: torque.dynamic_config().number_of_publishers() > 0 })
+}

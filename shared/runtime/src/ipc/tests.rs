@@ -589,3 +589,23 @@ fn a_root_iceoryx2_cannot_take_is_refused_naming_the_option() {
     }
     assert!(IpcConfig::new("rootchars").unwrap().with_root(Some(std::path::Path::new("/tmp/ok_root-1.x"))).is_ok());
 }
+
+#[test]
+fn live_roles_sees_a_live_plant_and_controller_and_not_an_ended_or_observing_one() {
+    let dom = domain("live");
+    let cfg = dom.0.clone();
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles::default(), "an unused prefix");
+    let _observer = ObserverEndpoint::new(&cfg).unwrap();
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles::default(), "an observer holds no role");
+    let plant = PlantEndpoint::new(&cfg).unwrap();
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles { plant: true, controller: false });
+    let ctl = ControllerEndpoint::new(&cfg).unwrap();
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles { plant: true, controller: true });
+    drop(plant);
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles { plant: false, controller: true });
+    drop(ctl);
+    assert_eq!(live_roles(&cfg).unwrap(), LiveRoles::default());
+    // the probe takes no role itself
+    let _plant = PlantEndpoint::new(&cfg).unwrap();
+    let _ctl = ControllerEndpoint::new(&cfg).unwrap();
+}
