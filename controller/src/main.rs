@@ -154,7 +154,7 @@ struct RunArgs {
     law: LawArgs,
     /// Solve budget in ms, passed to the solver as its time limit (default:
     /// controller.solve_budget_fraction x T / --time-scale in realtime, with --gain-update
-    /// ahead 0.7 of that period more; none in lockstep).
+    /// ahead 0.7 of that period more; none in lockstep). At most 1e9.
     #[arg(long)]
     solve_budget_ms: Option<f64>,
     /// How to wait for state samples.
@@ -289,15 +289,21 @@ fn positive_seconds(field: &str, v: f64) -> Result<std::time::Duration, ConfigEr
     }
 }
 
+/// `--solve-budget-ms`: checked and named in milliseconds, as given (at most 1e6 s, as
+/// `positive_seconds` and rehearse's bound).
+fn solve_budget(ms: Option<f64>) -> Result<Option<std::time::Duration>, ConfigError> {
+    match ms {
+        Some(ms) if !(ms.is_finite() && ms > 0.0 && ms <= 1e9) => Err(ConfigError::new("--solve-budget-ms", format!("{ms} must be in (0, 1e9]"))),
+        ms => Ok(ms.map(|ms| std::time::Duration::from_secs_f64(ms / 1e3))),
+    }
+}
+
 fn run_controller(args: RunArgs) -> ExitCode {
     let resolved = (|| -> Result<_, ConfigError> {
         let config = args.scenario.resolve()?;
         let plant_timeout = positive_seconds("--plant-timeout-s", args.plant_timeout_s)?;
         let state_timeout = positive_seconds("--state-timeout-s", args.state_timeout_s)?;
-        let solve_budget = args
-            .solve_budget_ms
-            .map(|ms| positive_seconds("--solve-budget-ms", ms / 1e3))
-            .transpose()?;
+        let solve_budget = solve_budget(args.solve_budget_ms)?;
         shared::contract::validate_prefix(&args.prefix).map_err(|e| ConfigError::new("--prefix", e.to_string()))?;
         args.rt.merged_with(&config.rt.controller).validate().map_err(|e| match e {
             runtime::rt::RtError::BadValue { option, message } => ConfigError::new(option, message),
@@ -470,7 +476,7 @@ fn replay(args: ReplayArgs) -> ExitCode {
         if !(args.tolerance.is_finite() && args.tolerance >= 0.0) {
             return Err(format!("--tolerance: {} must be finite and >= 0", args.tolerance));
         }
-        let budget = args.solve_budget_ms.map(|ms| positive_seconds("--solve-budget-ms", ms / 1e3)).transpose().map_err(|e| e.to_string())?;
+        let budget = solve_budget(args.solve_budget_ms).map_err(|e| e.to_string())?;
         Ok((config, budget))
     })();
     let (config, solve_budget) = match prepared {

@@ -389,3 +389,24 @@ fn a_stop_during_the_tables_build_ends_it_within_a_second_with_nothing_written()
     assert!(!table.exists(), "controller table wrote its file after a stop");
     assert!(!run_out.exists() && !offline_out.exists(), "a stopped build left its --out folder");
 }
+
+/// `--solve-budget-ms` is checked in milliseconds, as given and as rehearse checks it: the
+/// message quotes the value given, and a budget over the bound is refused (it was checked in
+/// seconds against 1e6 and said "-0.005" for -5).
+#[test]
+fn the_controllers_solve_budget_is_checked_and_named_in_milliseconds() {
+    let dir = TempDir::new("cli-budget");
+    for sub in ["run", "replay"] {
+        for (given, said) in [("-5", "-5 must be in (0, 1e9]"), ("2e9", "2000000000 must be in (0, 1e9]"), ("nan", "NaN must be in (0, 1e9]")] {
+            let mut c = command("controller");
+            c.args([sub, "--solve-budget-ms", given]);
+            match sub {
+                "run" => c.args(["--prefix", &unique_prefix("cbud"), "--plant-timeout-s", "0.2", "--out"]).arg(dir.join("run")),
+                _ => c.arg(dir.join("none.mcap")),
+            };
+            let o = c.output().unwrap();
+            expect_exit(&format!("controller {sub} --solve-budget-ms {given}"), &o, 2, &["--solve-budget-ms", said]);
+        }
+    }
+    assert!(!dir.join("run").exists(), "a refused run made its --out");
+}
