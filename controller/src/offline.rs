@@ -1,6 +1,5 @@
 //! `controller offline`: the paper's Section 4 in one process, one run per plant case.
 
-use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
@@ -76,9 +75,9 @@ impl OfflineError {
     /// 2 for an `--out` that cannot be claimed or holds something other than a file where a
     /// record goes (bad input), 1 for every other failure.
     pub fn exit_code(&self) -> u8 {
-        use runtime::files::OutputError;
         match self {
-            OfflineError::OutDir(_) | OfflineError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. } | OutputError::HardLinked { .. }) => 2,
+            OfflineError::OutDir(_) => 2,
+            OfflineError::Output(e) if e.is_refusal() => 2,
             OfflineError::Stopped { .. } => runtime::signals::exit_code(),
             _ => 1,
         }
@@ -263,11 +262,7 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
         let name = case_name(case);
         let dir = run.out.join(&name);
         // a case folder is an output folder too: not a link, not a live run's
-        if let Ok(md) = fs::symlink_metadata(&dir) {
-            if !md.is_dir() {
-                return Err(runtime::files::OutputError::NotRegular { option: "--out", path: dir, kind: runtime::files::file_kind(&md.file_type()) }.into());
-            }
-        }
+        runtime::files::output_subdir("--out", &run.out, &name)?;
         let _case_claim = runtime::files::OutDir::claim("--out", &dir, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;
         let csv_path = dir.join("trajectory.csv");
         let file = runtime::files::create_regular(&csv_path)?;

@@ -838,7 +838,8 @@ impl RunError {
     pub fn exit_code(&self) -> u8 {
         match self {
             RunError::Endpoint(e) if e.is_refused_prefix() || matches!(e, IpcError::Domain(_)) => 2,
-            RunError::OutDir(_) | RunError::Output(OutputError::InUse { .. } | OutputError::NotRegular { .. } | OutputError::HardLinked { .. }) => 2,
+            RunError::OutDir(_) => 2,
+            RunError::Output(e) if e.is_refusal() => 2,
             RunError::Law(_) => 2,
             // a signal while the endpoint was being set up
             RunError::Endpoint(IpcError::Interrupted) => signals::exit_code(),

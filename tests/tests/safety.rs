@@ -216,6 +216,61 @@ fn rehearse_refuses_a_prefix_a_foreign_plant_or_controller_uses_before_starting_
     assert_eq!(rows(&cout.join("trajectory.csv")), 0, "the foreign controller answered a plant: {}", stderr(&co));
 }
 
+/// `controller campaign` writes `worst/run<N>/trajectory.csv` and its figures at the end: a
+/// `worst` or `worst/run<N>` that is a link to a folder elsewhere, or an output that is a link
+/// or another file's hard link, is refused (exit 2 naming it) before the first run, and the
+/// files elsewhere stay as they were (it wrote through the links, and refused the others with
+/// exit 1 after every run).
+#[test]
+fn a_campaign_refuses_links_among_its_outputs_before_its_runs() {
+    let dir = TempDir::new("camplink");
+    let elsewhere = dir.join("elsewhere");
+    std::fs::create_dir_all(elsewhere.join("run0")).unwrap();
+    let keep = [elsewhere.join("trajectory.csv"), elsewhere.join("run0").join("trajectory.csv")];
+    for k in &keep {
+        std::fs::write(k, "KEEP\n").unwrap();
+    }
+    let decoy = dir.join("decoy.csv");
+    std::fs::write(&decoy, "KEEP\n").unwrap();
+    type Setup = fn(&Path, &Path, &Path);
+    let cases: [(&str, Setup, &str); 4] = [
+        ("worst a link", |out, elsewhere, _| std::os::unix::fs::symlink(elsewhere, out.join("worst")).unwrap(), "worst: is a symbolic link, not a folder"),
+        (
+            "worst/run0 a link",
+            |out, elsewhere, _| {
+                std::fs::create_dir_all(out.join("worst")).unwrap();
+                std::os::unix::fs::symlink(elsewhere, out.join("worst").join("run0")).unwrap()
+            },
+            "run0: is a symbolic link, not a folder",
+        ),
+        (
+            "a worst trajectory hard-linked",
+            |out, _, decoy| {
+                std::fs::create_dir_all(out.join("worst").join("run7")).unwrap();
+                std::fs::hard_link(decoy, out.join("worst").join("run7").join("trajectory.csv")).unwrap()
+            },
+            "hard links",
+        ),
+        ("campaign.json a link", |out, _, decoy| std::os::unix::fs::symlink(decoy, out.join("campaign.json")).unwrap(), "campaign.json: is a symbolic link"),
+    ];
+    for (i, (what, setup, says)) in cases.into_iter().enumerate() {
+        let out = dir.join(format!("out{i}"));
+        std::fs::create_dir_all(&out).unwrap();
+        setup(&out, &elsewhere, &decoy);
+        let mut c = command("controller");
+        c.args(["campaign", "--runs", "200", "--duration", "5", "--quiet", "--out"]).arg(&out);
+        let t0 = Instant::now();
+        let o = run("controller campaign", c);
+        expect_exit(&format!("campaign with {what}"), &o, 2, &["--out", says]);
+        assert!(t0.elapsed() < PROMPTLY, "{what}: refused after {:?}", t0.elapsed());
+        assert!(!out.join("campaign.csv").exists(), "{what}: a run's rows were written before the refusal");
+    }
+    for k in keep.iter().chain([&decoy]) {
+        assert_eq!(std::fs::read_to_string(k).unwrap(), "KEEP\n", "{} changed", k.display());
+    }
+    assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 2, "a file was made in the folder a link points to");
+}
+
 /// `controller offline` writes a folder per case under its --out: a case folder that is a live
 /// run's (here held by this test as a controller's), or a link, is refused like --out itself,
 /// and nothing in it changes. (Offline claimed only --out and rewrote the live trajectory.csv.)

@@ -21,6 +21,28 @@ pub const FILES: [&str; 8] = [
     "worst/run<N>/trajectory.csv",
 ];
 
+/// Refuses, before any run, what a campaign would write through or into at its end: one of
+/// its files that is a link, a FIFO or another file's hard link, `worst/` or a `worst/run<N>`
+/// folder that is not a folder (a link to one elsewhere), or a file in one of those.
+pub fn check_outputs(out: &runtime::files::OutDir) -> Result<(), CampaignError> {
+    use runtime::files::{check_output_file, output_subdir};
+    for name in FILES.iter().filter(|f| !f.contains('/')) {
+        check_output_file("--out", &out.join(name))?;
+    }
+    if std::fs::symlink_metadata(out.join("worst")).is_err() {
+        return Ok(()); // made at the end
+    }
+    let worst = output_subdir("--out", out.path(), "worst")?;
+    let entries = std::fs::read_dir(&worst).map_err(|e| CampaignError::Io { path: worst.clone(), source: e })?;
+    for entry in entries {
+        let entry = entry.map_err(|e| CampaignError::Io { path: worst.clone(), source: e })?;
+        let Some(name) = entry.file_name().to_str().filter(|n| n.starts_with("run")).map(str::to_owned) else { continue };
+        let run = output_subdir("--out", &worst, &name)?;
+        check_output_file("--out", &run.join("trajectory.csv"))?;
+    }
+    Ok(())
+}
+
 /// Runs the worst cases again (runs are deterministic) and writes their trajectories in
 /// `offline`'s format to `worst/run<N>/trajectory.csv`.
 pub fn write_worst(plan: &Plan, out: &runtime::files::OutDir, worst: &[&RunResult]) -> Result<Vec<(String, Vec<StepRecord>)>, CampaignError> {
@@ -28,8 +50,8 @@ pub fn write_worst(plan: &Plan, out: &runtime::files::OutDir, worst: &[&RunResul
     for r in worst {
         let (_, records) = run_one(plan, &r.case)?;
         let name = format!("run{}", r.case.run);
-        let dir = out.join("worst").join(&name);
-        std::fs::create_dir_all(&dir).map_err(|e| CampaignError::Io { path: dir.clone(), source: e })?;
+        // not through a link to a folder elsewhere (checked at the start, and again now)
+        let dir = runtime::files::output_subdir("--out", &runtime::files::output_subdir("--out", out.path(), "worst")?, &name)?;
         let path = dir.join("trajectory.csv");
         let io = |e| CampaignError::Io { path: path.clone(), source: e };
         let mut w = std::io::BufWriter::new(runtime::files::create_regular(&path)?);

@@ -64,6 +64,7 @@ impl CampaignError {
     pub fn exit_code(&self) -> u8 {
         match self {
             CampaignError::BadInput { .. } | CampaignError::OutDir(_) => 2,
+            CampaignError::Output(e) if e.is_refusal() => 2,
             CampaignError::Stopped(_) => runtime::signals::exit_code(),
             _ => 1,
         }
@@ -235,6 +236,7 @@ impl Rows {
 /// worst runs' trajectories and the figures to `plan.out`.
 pub fn run_campaign(plan: &Plan) -> Result<CampaignEnd, CampaignError> {
     let out = runtime::files::OutDir::claim("--out", &plan.out, runtime::files::Role::Campaign).map_err(CampaignError::OutDir)?;
+    figures::check_outputs(&out)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(plan.threads)
         .build()

@@ -163,6 +163,51 @@ pub enum OutputError {
     NotRegular { option: &'static str, path: PathBuf, kind: &'static str },
     #[error("{option} {path}: has {links} hard links (it is another file too); not written")]
     HardLinked { option: &'static str, path: PathBuf, links: u64 },
+    #[error("{option} {path}: is a {kind}, not a folder; nothing is written through it")]
+    NotDirectory { option: &'static str, path: PathBuf, kind: &'static str },
+}
+
+impl OutputError {
+    /// What is at the path is not this run's to write (a live run's, a link, another file's
+    /// hard link, not a file or folder): bad input, exit 2, where an I/O failure is 1.
+    pub fn is_refusal(&self) -> bool {
+        !matches!(self, OutputError::Io { .. })
+    }
+}
+
+/// Refuses an existing `path` that an output file must not be written through (see
+/// [`create_regular`]), without touching it: for a run that writes some outputs only at its
+/// end, so that they are refused before its work, not after.
+pub fn check_output_file(option: &'static str, path: &Path) -> Result<(), OutputError> {
+    match std::fs::symlink_metadata(path) {
+        Ok(meta) => of_its_own(option, path, &meta),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(()),
+        Err(source) => Err(OutputError::Io { option, path: path.to_path_buf(), source }),
+    }
+}
+
+/// The folder `parent/name` of a run's outputs, made if absent; an existing entry there that is
+/// not a folder (a symbolic link to one elsewhere included) is refused, so that nothing is
+/// written outside the run's `--out`.
+pub fn output_subdir(option: &'static str, parent: &Path, name: &str) -> Result<PathBuf, OutputError> {
+    let path = parent.join(name);
+    let io = |source| OutputError::Io { option, path: path.clone(), source };
+    match std::fs::symlink_metadata(&path) {
+        Ok(meta) if meta.is_dir() => return Ok(path),
+        Ok(meta) => return Err(OutputError::NotDirectory { option, path: path.clone(), kind: file_kind(&meta.file_type()) }),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+        Err(e) => return Err(io(e)),
+    }
+    match std::fs::create_dir(&path) {
+        Ok(()) => Ok(path),
+        // made meanwhile: looked at again
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => match std::fs::symlink_metadata(&path) {
+            Ok(meta) if meta.is_dir() => Ok(path),
+            Ok(meta) => Err(OutputError::NotDirectory { option, path: path.clone(), kind: file_kind(&meta.file_type()) }),
+            Err(e) => Err(io(e)),
+        },
+        Err(e) => Err(io(e)),
+    }
 }
 
 /// An output directory claimed by this process (see the module docs). Dropping it, or the
