@@ -416,6 +416,11 @@ fn bench(args: BenchArgs) -> ExitCode {
         exe,
         display: report::progress::Display::for_stderr(args.quiet),
     };
+    // its two files would replace a live run's, or be replaced by them
+    if let Err(e) = runtime::files::refuse_live_run("--out", &args.out) {
+        eprintln!("controller bench: {e}");
+        return ExitCode::from(2);
+    }
     // a stop ends the bench at its next phase or sample, its peers ended (BenchError::Stopped)
     runtime::signals::install();
     match bench::run_bench(&config, &opts) {
@@ -445,6 +450,11 @@ struct NotReplaceable {
 /// link, a FIFO) is refused before any work starts, so nothing already written is lost.
 fn check_replaceable(path: &Path, what: &str, is_ours: impl Fn(&serde_json::Value) -> bool) -> Result<(), NotReplaceable> {
     let refuse = |why: String| NotReplaceable { path: path.to_path_buf(), why };
+    // nor into a live run's folder: the run could replace it, or it a file of the run's
+    let folder = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    if let Err(runtime::files::OutputError::InUse { role, pid, .. }) = runtime::files::refuse_live_run("--out", folder) {
+        return Err(refuse(format!("its folder is in use by a live {role} (pid {pid})")));
+    }
     let md = match std::fs::symlink_metadata(path) {
         Ok(md) => md,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),

@@ -47,6 +47,9 @@ pub enum CampaignError {
     BadInput { option: String, message: String },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    /// `--out` could not be claimed (a live run's or campaign's folder: exit 2).
+    #[error(transparent)]
+    OutDir(runtime::files::OutputError),
 }
 
 impl CampaignError {
@@ -58,6 +61,7 @@ impl CampaignError {
         match self {
             CampaignError::BadInput { .. } => 2,
             CampaignError::Io { .. } => 1,
+            CampaignError::OutDir(e) => if e.is_refusal() { 2 } else { 1 },
         }
     }
 }
@@ -334,7 +338,8 @@ impl Pool<'_> {
 /// Runs every case, `jobs` at once, and writes the table. Returns the exit code.
 pub fn run(cases: &[CaseSpec], jobs: usize, out: &Path) -> Result<u8, CampaignError> {
     let exe = std::env::current_exe().map_err(|e| CampaignError::Io { path: "rehearse".into(), source: e })?;
-    std::fs::create_dir_all(out).map_err(|e| CampaignError::Io { path: out.to_path_buf(), source: e })?;
+    // as controller campaign's --out: not a live run's folder, nor a live campaign's
+    let _claim = runtime::files::OutDir::claim("--out", out, runtime::files::Role::Campaign).map_err(CampaignError::OutDir)?;
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
     let mut pool = Pool { cases, exe, out, base: format!("rc{}x{nanos}", std::process::id()), running: Vec::new(), done: Vec::new(), stopped: false };
     if let Err(e) = pool.drive(jobs) {

@@ -101,3 +101,32 @@ fn bad_campaign_files_exit_2_naming_the_key() {
     c.arg("--campaign").arg(&file).args(["--campaign-jobs", "0"]).arg("--out").arg(dir.join("j0"));
     expect_exit("--campaign-jobs 0", &run("j0", c), 2, &["--campaign-jobs"]);
 }
+
+/// A campaign holds its `--out` while it runs: a second campaign (rehearse's or the
+/// controller's) into it is refused (exit 2, naming the live one), not run into the same case
+/// folders with one `campaign.json` contradicting the other's table.
+#[test]
+fn a_second_campaign_into_a_live_campaigns_folder_is_refused() {
+    let dir = TempDir::new("rcampaign-two");
+    let file = dir.join("cases.toml");
+    std::fs::write(&file, "[[case]]\nname = \"long\"\nduration = 60\n").unwrap();
+    let out_dir = dir.join("out");
+    let mut c = command("rehearse");
+    c.arg("--campaign").arg(&file).arg("--out").arg(&out_dir);
+    let first = testkit::Proc::spawn("the first campaign", c);
+    // its case is under way: the campaign holds the folder by then
+    testkit::wait_for_file(&out_dir.join("long").join("rehearse.log"), std::time::Duration::from_secs(60));
+    let mut second = command("rehearse");
+    second.arg("--campaign").arg(&file).arg("--out").arg(&out_dir);
+    let mut controllers = command("controller");
+    controllers.args(["campaign", "--runs", "2", "--duration", "1", "--quiet", "--out"]).arg(&out_dir);
+    for (what, c) in [("rehearse --campaign", second), ("controller campaign", controllers)] {
+        let o = run(what, c);
+        expect_exit(&format!("{what} into a live campaign's --out"), &o, 2, &["--out", "in use by a live campaign"]);
+    }
+    assert!(!out_dir.join("campaign.csv").exists(), "controller campaign wrote its table into the live campaign's folder");
+    first.signal(libc::SIGINT);
+    let o = first.finish();
+    assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(read_json(&out_dir.join("campaign.json"))["cases"].is_array());
+}

@@ -137,7 +137,15 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
         c.args(["offline", "--solver", "ipm", "--duration", "0.3", "--out"]).arg(out);
         c
     };
-    let cases: [(&str, Command, &str); 7] = [
+    let campaign_file = write(&dir, "campaign.toml", "[[case]]\nname = \"a\"\nduration = 1\n");
+    let controller_into = |args: &[&str], out: &Path| {
+        let mut c = command("controller");
+        c.args(args).arg("--out").arg(out);
+        c
+    };
+    let mut campaign_into = command("rehearse");
+    campaign_into.arg("--campaign").arg(&campaign_file).arg("--out").arg(&pout);
+    let cases: [(&str, Command, &str); 11] = [
         ("plant, same prefix and --out", plant_cmd(&prefix, &pout, &["--controller-timeout-s", "1"]), "--prefix"),
         ("plant, same --out", plant_cmd(&other, &pout, &["--controller-timeout-s", "1"]), "--out"),
         ("controller, same prefix and --out", controller_cmd(&prefix, &cout, &["--plant-timeout-s", "1"]), "--prefix"),
@@ -146,6 +154,11 @@ fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
         ("controller into the live plant's --out", controller_cmd(&other, &pout, &["--plant-timeout-s", "1"]), "in use by a live plant"),
         ("offline into the live plant's --out", offline_into(&pout), "in use by a live plant"),
         ("offline into the live controller's --out", offline_into(&cout), "in use by a live controller"),
+        // tools that write a file or two into a folder: not into a live run's
+        ("rehearse --campaign into the live plant's --out", campaign_into, "in use by a live plant"),
+        ("bench into the live controller's --out", controller_into(&["bench", "--states", "2", "--skip-round-trip", "--quiet"], &cout), "in use by a live controller"),
+        ("replay report into the live plant's --out", controller_into(&["replay", "none.mcap"], &pout.join("replay.json")), "in use by a live plant"),
+        ("table into the live controller's --out", controller_into(&["table", "--quiet"], &cout.join("table.json")), "in use by a live controller"),
     ];
     for (what, cmd, names) in cases {
         let t0 = Instant::now();

@@ -186,6 +186,18 @@ pub fn check_output_file(option: &'static str, path: &Path) -> Result<(), Output
     }
 }
 
+/// Refuses `dir` when a live run (any role) holds it: for a tool that writes a file or two
+/// into a folder without claiming it (`bench --out`, the folder of `replay --out` or `table
+/// --out`), whose file the live run could replace or which could replace the run's. A folder
+/// that does not exist, or whose locks cannot be probed, is not refused here (the write
+/// reports what is wrong with it).
+pub fn refuse_live_run(option: &'static str, dir: &Path) -> Result<(), OutputError> {
+    match live_other_role(dir, None) {
+        Ok(Some((role, pid))) => Err(OutputError::InUse { option, path: dir.to_path_buf(), role, pid }),
+        _ => Ok(()),
+    }
+}
+
 /// The folder `parent/name` of a run's outputs, made if absent; an existing entry there that is
 /// not a folder (a symbolic link to one elsewhere included) is refused, so that nothing is
 /// written outside the run's `--out`.
@@ -266,7 +278,7 @@ impl OutDir {
         }
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
-        let refusal = match live_other_role(dir, role) {
+        let refusal = match live_other_role(dir, Some(role)) {
             Ok(None) => None,
             Ok(Some((other, pid))) => Some(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid }),
             // not known to be free: refused, not taken blind
@@ -410,12 +422,12 @@ pub(crate) fn try_flock(file: &File, exclusive: bool) -> io::Result<bool> {
 /// lock, so two claimants probing at once do not take each other for live runs. An error when
 /// that cannot be told: the folder cannot be listed, or another role's lock file cannot be
 /// opened and probed (a symbolic link, an unreadable file).
-fn live_other_role(dir: &Path, role: Role) -> io::Result<Option<(String, String)>> {
+fn live_other_role(dir: &Path, role: Option<Role>) -> io::Result<Option<(String, String)>> {
     let unprobed = |path: &Path, e: io::Error| io::Error::new(e.kind(), format!("cannot tell whether {} is a live run's lock: {e}", path.display()));
     for entry in std::fs::read_dir(dir).map_err(|e| io::Error::new(e.kind(), format!("cannot list it to look for a live run of another role: {e}")))? {
         let entry = entry?;
         let name = entry.file_name();
-        let Some(other) = lock_role(&name).filter(|r| *r != role.name()) else { continue };
+        let Some(other) = lock_role(&name).filter(|r| role.is_none_or(|role| *r != role.name())) else { continue };
         let path = entry.path();
         // a lock of one of this project's roles must be probed; another `.x.lock` counts
         // only when it is held
