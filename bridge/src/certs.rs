@@ -100,6 +100,22 @@ impl Ca {
         let key_pem = String::from_utf8(crate::tls::read_pem_file("--ca-key", key_path, true).map_err(|e| CertError::Unreadable(e.to_string()))?)
             .map_err(|_| CertError::Bad { option: "--ca-key", what: format!("{}: not text", key_path.display()) })?;
         let key = KeyPair::from_pem(&key_pem).map_err(|e| CertError::Bad { option: "--ca-key", what: format!("{}: {e}", key_path.display()) })?;
+        // rcgen signs with any key under any certificate: the pair is checked here, or the
+        // bridges would refuse (a wrong key) or trust (a non-CA) what this made
+        let bad_cert = |what: String| CertError::Bad { option: "--ca-cert", what: format!("{}: {what}", cert_path.display()) };
+        let der = rustls::pki_types::pem::PemObject::from_pem_slice(cert_pem.as_bytes())
+            .map(|c: rustls::pki_types::CertificateDer<'static>| c.to_vec())
+            .map_err(|e| bad_cert(format!("not a PEM certificate: {e}")))?;
+        let (_, cert) = x509_parser::parse_x509_certificate(&der).map_err(|e| bad_cert(format!("not an X.509 certificate: {e}")))?;
+        if !cert.is_ca() {
+            return Err(bad_cert("is not a CA certificate (no basic constraint CA:TRUE): give the loop's ca.pem".into()));
+        }
+        if cert.key_usage().ok().flatten().is_some_and(|ku| !ku.value.key_cert_sign()) {
+            return Err(bad_cert("may not sign certificates (its key usage lacks keyCertSign)".into()));
+        }
+        if cert.public_key().raw != rcgen::PublicKeyData::subject_public_key_info(&key).as_slice() {
+            return Err(CertError::Bad { option: "--ca-key", what: format!("{}: is not the key of --ca-cert {} (its public key differs)", key_path.display(), cert_path.display()) });
+        }
         let issuer = Issuer::from_ca_cert_pem(&cert_pem, key).map_err(|e| CertError::Bad { option: "--ca-cert", what: format!("{}: {e}", cert_path.display()) })?;
         Ok(Ca { cert_pem, issuer })
     }

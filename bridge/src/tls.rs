@@ -461,6 +461,17 @@ mod tests {
     }
 
     #[test]
+    fn a_ca_for_gen_certs_must_be_a_ca_and_its_key_the_certificates() {
+        let d = Dir::new("caload");
+        assert!(Ca::load(&d.p("ca.pem"), &d.p("ca.key")).is_ok());
+        let err = |cert: &str, key: &str| Ca::load(&d.p(cert), &d.p(key)).err().map(|e| e.to_string()).unwrap_or_default();
+        let wrong_key = err("ca.pem", "plant-side.key");
+        assert!(wrong_key.starts_with("--ca-key: ") && wrong_key.contains("is not the key of --ca-cert"), "{wrong_key}");
+        let not_a_ca = err("plant-side.pem", "plant-side.key");
+        assert!(not_a_ca.starts_with("--ca-cert: ") && not_a_ca.contains("is not a CA certificate"), "{not_a_ca}");
+    }
+
+    #[test]
     fn own_certificates_that_the_peer_would_refuse_are_refused() {
         let d = Dir::new("own");
         let cn = certs::common_name("t", Side::PlantSide);
