@@ -139,6 +139,13 @@ pub fn prepare_root(root: &Path) -> Result<(), DomainError> {
         };
         return Err(DomainError::RootEntryNotDir { root, entry, kind });
     }
+    // iceoryx2 makes the missing ones itself, and where it cannot (/proc, /sys, a read-only
+    // mount) fails with an `InternalError` naming nothing: tried here with a folder of our own
+    if ROOT_ENTRIES.iter().any(|e| std::fs::symlink_metadata(root.join(e)).is_err()) {
+        let probe = root.join(format!(".labmate-probe-{}", std::process::id()));
+        std::fs::DirBuilder::new().mode(0o700).create(&probe).map_err(|e| DomainError::RootIo(root.clone(), format!("cannot make iceoryx2's folders in it: {e}")))?;
+        let _ = std::fs::remove_dir(&probe);
+    }
     Ok(())
 }
 
@@ -552,6 +559,14 @@ mod tests {
             assert_eq!(unsafe { libc::chown(c.as_ptr(), 65534, 65534) }, 0);
             let e = prepare_root(&other).unwrap_err();
             assert!(matches!(e, DomainError::RootForeignOwner { owner: 65534, .. }), "{e}");
+            // a root of ours where nothing can be made (iceoryx2 said only `InternalError`)
+            for pseudo in ["/proc", "/sys"] {
+                let e = prepare_root(Path::new(pseudo)).unwrap_err();
+                assert!(matches!(e, DomainError::RootIo(..)) && e.to_string().contains("cannot make iceoryx2's folders"), "{pseudo}: {e}");
+            }
         }
+        // the probe leaves nothing behind
+        let names: Vec<_> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert!(names.is_empty(), "{names:?}");
     }
 }
