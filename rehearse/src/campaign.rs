@@ -138,7 +138,10 @@ impl CaseSpec {
 /// can check without starting anything (the children check the rest, and say so: exit 2).
 pub fn load(path: &Path) -> Result<(Vec<CaseSpec>, Option<usize>), CampaignError> {
     let text = runtime::files::read_bounded("--campaign", path, MAX_FILE_BYTES).map_err(|e| CampaignError::bad("--campaign", e.to_string()))?;
-    let file: CampaignFile = toml::from_str(&text).map_err(|e| CampaignError::bad(format!("--campaign {}", path.display()), e.message().trim().to_string()))?;
+    let file: CampaignFile = toml::from_str(&text).map_err(|e| {
+        let key = e.span().map(|s| format!(" {}", shared::config::locate_key(&text, s.start))).unwrap_or_default();
+        CampaignError::bad(format!("--campaign {}{key}", path.display()), e.message().trim().to_string())
+    })?;
     if file.case.is_empty() {
         return Err(CampaignError::bad("--campaign", "holds no [[case]]"));
     }

@@ -793,13 +793,21 @@ fn a_type(v: &toml::Value) -> &'static str {
     }
 }
 
-fn locate_key(text: &str, offset: usize) -> String {
+/// The dotted key of the TOML line holding byte `offset` of `text` (for a serde error's span),
+/// with the index of an array of tables: `simulation.mass_kg`, `case[2].duration`.
+pub fn locate_key(text: &str, offset: usize) -> String {
     let mut table = String::new();
     let mut key = String::new();
     let mut pos = 0;
+    let mut arrays: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     for line in text.split_inclusive('\n') {
         let trimmed = line.trim();
-        if trimmed.starts_with('[') {
+        if trimmed.starts_with("[[") {
+            let name = trimmed.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+            let n = arrays.entry(name.clone()).and_modify(|n| *n += 1).or_insert(0);
+            table = format!("{name}[{n}]");
+            key.clear();
+        } else if trimmed.starts_with('[') {
             table = trimmed.trim_matches(|c| c == '[' || c == ']').trim().to_string();
             key.clear();
         } else if let Some((k, _)) = trimmed.split_once('=') {

@@ -73,8 +73,11 @@ duration = 3
 #[test]
 fn bad_campaign_files_exit_2_naming_the_key() {
     let dir = TempDir::new("rcampaign-bad");
-    let cases: [(&str, &str, &[&str]); 10] = [
+    let cases: [(&str, &str, &[&str]); 12] = [
         ("unknown", "[[case]]\nname = \"a\"\nmass = 1.0\n", &[]),
+        // a value of the wrong type: the key and the case it is in
+        ("type", "[[case]]\nname = \"a\"\n[[case]]\nname = \"b\"\nduration = \"x\"\n", &[]),
+        ("jobs-type", "jobs = \"2\"\n[[case]]\nname = \"a\"\n", &[]),
         ("empty", "jobs = 1\n", &[]),
         ("dup", "[[case]]\nname = \"a\"\n[[case]]\nname = \"a\"\n", &[]),
         ("name", "[[case]]\nname = \"a/b\"\n", &[]),
@@ -86,7 +89,7 @@ fn bad_campaign_files_exit_2_naming_the_key() {
         ("small", "[[case]]\nname = \"a\"\ninertia_scale = 0.0005\n", &[]),
         ("slow", "[[case]]\nname = \"a\"\nmode = \"realtime\"\ntime_scale = 0.0005\n", &[]),
     ];
-    let words = ["unknown field", "no [[case]]", "used twice", "case[0].name", "case[0].mass_scale", "case[0].fault", "jobs", "--mass-scale", "case[0].inertia_scale", "case[0].time_scale"];
+    let words = ["case[0].mass: unknown field", "case[1].duration: invalid type", "jobs: invalid type", "no [[case]]", "used twice", "case[0].name", "case[0].mass_scale", "case[0].fault", "jobs", "--mass-scale", "case[0].inertia_scale", "case[0].time_scale"];
     for ((tag, text, extra), word) in cases.iter().zip(words) {
         let file = dir.join(format!("{tag}.toml"));
         std::fs::write(&file, text).unwrap();
