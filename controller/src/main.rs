@@ -228,6 +228,9 @@ impl LawArgs {
             // Harmless, so a warning: launchers may pass their realtime default through.
             eprintln!("controller: --gain-update {} has no effect with --law offline-table (the table law never solves on line)", self.gain_update.name());
         }
+        if self.law == LawKind::Online && self.no_interpolate {
+            eprintln!("controller: --no-interpolate has no effect without --law offline-table (the online law has no table)");
+        }
         if self.law == LawKind::Online && self.table.is_some() {
             return Err(LawError::TableWithoutTableLaw);
         }

@@ -410,3 +410,18 @@ fn the_controllers_solve_budget_is_checked_and_named_in_milliseconds() {
     }
     assert!(!dir.join("run").exists(), "a refused run made its --out");
 }
+
+/// Options of the table law given to the online law: `--table` is refused, `--no-interpolate`
+/// (harmless) is said to have no effect rather than taken silently.
+#[test]
+fn table_law_options_given_to_the_online_law_are_named() {
+    let dir = TempDir::new("cli-tableopts");
+    let mut c = command("controller");
+    c.args(["offline", "--solver", "ipm", "--duration", "0.3", "--quiet", "--no-interpolate", "--out"]).arg(dir.join("a"));
+    let o = run("controller offline --no-interpolate", c);
+    expect_success("controller offline --no-interpolate", &o);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--no-interpolate has no effect without --law offline-table"), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut c = command("controller");
+    c.args(["offline", "--duration", "0.3", "--quiet", "--table"]).arg(dir.join("t.json")).arg("--out").arg(dir.join("b"));
+    expect_exit("controller offline --table", &run("controller offline --table", c), 2, &["--table needs --law offline-table"]);
+}
