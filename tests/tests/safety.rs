@@ -284,6 +284,48 @@ fn a_campaign_refuses_links_among_its_outputs_before_its_runs() {
     assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 2, "a file was made in the folder a link points to");
 }
 
+/// A folder holds the runs of one role: an ended run of another role there (its
+/// `.<role>.lock` stays) is refused, so that its `summary.json` and records are neither
+/// replaced nor mixed with a run of another kind (offline, plant and controller used to write
+/// over a rehearsal's summary.json); the same role runs there again as before.
+#[test]
+fn an_earlier_run_of_another_role_in_out_is_refused_and_kept() {
+    let dir = TempDir::new("otherrole");
+    let out = dir.join("offline");
+    let offline = || {
+        let mut c = command("controller");
+        c.args(["offline", "--solver", "ipm", "--duration", "0.3", "--quiet", "--out"]).arg(&out);
+        run("controller offline", c)
+    };
+    expect_success("controller offline", &offline());
+    let snapshot = || -> Vec<(PathBuf, Vec<u8>)> {
+        let mut files: Vec<_> = testkit::files_under(&out).into_iter().map(|f| { let b = std::fs::read(&f).unwrap(); (f, b) }).collect();
+        files.sort();
+        files
+    };
+    let before = snapshot();
+    let prefix = unique_prefix("orl");
+    let mut rehearse_into = command("rehearse");
+    rehearse_into.args(["--prefix", &prefix, "--duration", "1", "--no-plots", "--replace", "--out"]).arg(&out);
+    let mut campaign_into = command("controller");
+    campaign_into.args(["campaign", "--runs", "2", "--duration", "1", "--quiet", "--out"]).arg(&out);
+    let cases: [(&str, Command); 4] = [
+        ("plant", plant_cmd(&prefix, &out, &["--controller-timeout-s", "0.2"])),
+        ("controller run", controller_cmd(&prefix, &out, &["--plant-timeout-s", "0.2"])),
+        ("rehearse --replace", rehearse_into),
+        ("controller campaign", campaign_into),
+    ];
+    for (what, cmd) in cases {
+        let t0 = Instant::now();
+        let o = run(what, cmd);
+        expect_exit(&format!("{what} into an offline run's folder"), &o, 2, &["--out", "holds an earlier offline run"]);
+        assert!(t0.elapsed() < PROMPTLY, "{what}: refused after {:?}", t0.elapsed());
+        assert!(snapshot() == before, "{what} changed the offline run's files");
+    }
+    // its own role replaces it, as before
+    expect_success("controller offline again", &offline());
+}
+
 /// `controller offline` writes a folder per case under its --out: a case folder that is a live
 /// run's (here held by this test as a controller's), or a link, is refused like --out itself,
 /// and nothing in it changes. (Offline claimed only --out and rewrote the live trajectory.csv.)

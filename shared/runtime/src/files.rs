@@ -165,6 +165,8 @@ pub enum OutputError {
     HardLinked { option: &'static str, path: PathBuf, links: u64 },
     #[error("{option} {path}: is a {kind}, not a folder; nothing is written through it")]
     NotDirectory { option: &'static str, path: PathBuf, kind: &'static str },
+    #[error("{option} {path}: holds an earlier {role} run (its .{role}.lock): its files would be replaced or mixed with this one's; choose another {option}, or move that run away")]
+    EarlierRun { option: &'static str, path: PathBuf, role: &'static str },
 }
 
 impl OutputError {
@@ -279,7 +281,9 @@ impl OutDir {
         // A live process of another role in the same directory would write its summary.json
         // (and figures) over ours, or we over its: one live role per directory.
         let refusal = match live_other_role(dir, Some(role)) {
-            Ok(None) => None,
+            // an ended run of another role: its summary.json (or trajectory.csv) would be
+            // replaced by ours, or left mixed with ours; one role's runs per folder
+            Ok(None) => earlier_other_role(dir, role).map(|other| OutputError::EarlierRun { option, path: dir.to_path_buf(), role: other }),
             Ok(Some((other, pid))) => Some(OutputError::InUse { option, path: dir.to_path_buf(), role: other, pid }),
             // not known to be free: refused, not taken blind
             Err(source) => Some(io(source)),
@@ -445,6 +449,17 @@ fn live_other_role(dir: &Path, role: Option<Role>) -> io::Result<Option<(String,
         }
     }
     Ok(None)
+}
+
+/// The role of another of this project's roles whose lock (held or not) is in `dir`: a run of
+/// that role wrote there.
+fn earlier_other_role(dir: &Path, role: Role) -> Option<&'static str> {
+    let entries = std::fs::read_dir(dir).ok()?;
+    entries.flatten().find_map(|e| {
+        let name = e.file_name();
+        let other = lock_role(&name)?;
+        Role::ALL.iter().find(|r| **r != role && r.name() == other).map(|r| r.name())
+    })
 }
 
 /// An output (or lock) file must be a regular file of its own: not a FIFO or a device, and
