@@ -681,10 +681,12 @@ mod tests {
         assert!(e.contains("in use by a live plant"), "{e}");
         assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file in the live folder");
         drop(a);
-        // a stale lock of another role (its process gone) does not hold the directory
-        let _c = OutDir::claim("--out", &d, Role::Controller).unwrap();
-        let e = OutDir::claim("--out", &d, Role::Plant).unwrap_err().to_string();
-        assert!(e.contains("in use by a live controller"), "{e}");
+        // the ended plant's lock: the folder holds a plant run, which another role would
+        // replace or mix with its own; the plant's role runs there again
+        let e = OutDir::claim("--out", &d, Role::Controller).unwrap_err();
+        assert!(matches!(e, OutputError::EarlierRun { role: "plant", .. }), "{e}");
+        assert!(!d.join(".controller.lock").exists(), "the refused claim left its lock file");
+        let _p = OutDir::claim("--out", &d, Role::Plant).unwrap();
     }
 
     #[test]

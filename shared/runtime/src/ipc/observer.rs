@@ -198,6 +198,9 @@ pub struct LiveRoles {
 /// refused, but its controller would join a foreign plant's loop. The probe's node opens the
 /// two sample services and makes no port; services it created go with it.
 pub fn live_roles(cfg: &IpcConfig) -> Result<LiveRoles, IpcError> {
+    // dropped after the node: the prefix's management segment, when no one else is there, goes
+    // too (a probe of an unused prefix leaves nothing in /dev/shm)
+    let _leftovers = LeftoversAtExit(cfg);
     let (names, config) = prepare_domain(cfg)?;
     let node = create_node(&config, &names, "probe")?;
     let state = open_pubsub::<StateSample>(&node, &names.state, STATE_HISTORY)?;

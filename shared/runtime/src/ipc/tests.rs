@@ -595,6 +595,8 @@ fn live_roles_sees_a_live_plant_and_controller_and_not_an_ended_or_observing_one
     let dom = domain("live");
     let cfg = dom.0.clone();
     assert_eq!(live_roles(&cfg).unwrap(), LiveRoles::default(), "an unused prefix");
+    let segments = || std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().contains(&cfg.names().unwrap().iceoryx2_prefix)).count();
+    assert_eq!(segments(), 0, "the probe of an unused prefix left its management segment");
     let _observer = ObserverEndpoint::new(&cfg).unwrap();
     assert_eq!(live_roles(&cfg).unwrap(), LiveRoles::default(), "an observer holds no role");
     let plant = PlantEndpoint::new(&cfg).unwrap();
