@@ -121,7 +121,10 @@ impl fmt::Display for TableError {
             ),
             TableError::Reference(m) => write!(f, "ellipsoid table reference: {m}"),
             TableError::InvalidOptions(m) => write!(f, "ellipsoid table options: {m}"),
-            TableError::SolveFailed { level, status } => write!(f, "ellipsoid table level {level}: SDP not solved ({status})"),
+            TableError::SolveFailed { level, status } => write!(
+                f,
+                "ellipsoid table level {level}: SDP not solved ({status}); the configuration's limits.u_max, [uncertainty] intervals and initial error set its LMIs: one of them leaves no solution the solver finds"
+            ),
             TableError::VerificationFailed { level, detail } => {
                 write!(f, "ellipsoid table level {level}: verification failed: {detail}")
             }
