@@ -150,6 +150,9 @@ fn abs_du(a: [f64; 2], b: [f64; 2]) -> f64 {
 /// file is refused at once.
 pub fn read_recording(file: &Path, config: &Config) -> Result<Recording, ReplayError> {
     let rec = Recording::read(file)?;
+    if rec.trailing_bytes > 0 {
+        eprintln!("controller replay: {}: {} bytes after the recording's end are not part of it; ignored", file.display(), rec.trailing_bytes);
+    }
     check_config(file, &rec, config)?;
     Ok(rec)
 }

@@ -215,6 +215,9 @@ pub struct Recording {
     pub torques: Vec<Stamped<TorqueSample>>,
     /// Why reading stopped before a footer (a recorder killed or out of disk), if it did.
     pub truncated: Option<String>,
+    /// Bytes after the end magic of a finished file (not part of the recording: appended
+    /// data, or the file was extended), ignored.
+    pub trailing_bytes: u64,
 }
 
 /// Why a recording cannot be read: always names the file.
@@ -404,6 +407,11 @@ impl Recording {
             Ok(result) => result?,
             Err(why) => return Err(ReadError::Damaged(path.into(), format!("the MCAP reader gave up on it ({why})"))),
         }
+        if footer && !bytes.ends_with(mcap::MAGIC) {
+            // the end magic follows the footer: the last one in the file is the recording's end
+            let end = bytes.windows(mcap::MAGIC.len()).rposition(|w| w == mcap::MAGIC).map_or(bytes.len(), |p| p + mcap::MAGIC.len());
+            reader.out.trailing_bytes = (bytes.len() - end) as u64;
+        }
         if !footer && reader.out.truncated.is_none() {
             reader.out.truncated = Some("no footer (the recorder did not finish the file)".into());
         }
@@ -520,6 +528,17 @@ mod damaged_files {
         att.extend_from_slice(&0u64.to_le_bytes());
         let e = read_bytes(&d, "att.mcap", &with_before_first_chunk(&good, &record(0x09, &att))).unwrap_err();
         assert!(matches!(e, ReadError::Damaged(..)), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn bytes_after_a_finished_files_end_are_counted_not_read() {
+        let d = scratch("trail");
+        let good = recording(&d.join("good.mcap"), 4);
+        let whole = Recording::read(&d.join("good.mcap")).unwrap();
+        assert_eq!((whole.states.len(), whole.trailing_bytes, whole.truncated.is_none()), (4, 0, true));
+        let r = read_bytes(&d, "zeros.mcap", &[good.as_slice(), &[0u8; 4096]].concat()).unwrap();
+        assert_eq!((r.states.len(), r.trailing_bytes, r.truncated.is_none()), (4, 4096, true));
         let _ = std::fs::remove_dir_all(&d);
     }
 
