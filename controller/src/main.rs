@@ -419,6 +419,10 @@ fn bench(args: BenchArgs) -> ExitCode {
         exe,
         display: report::progress::Display::for_stderr(args.quiet),
     };
+    if let Some(ft) = std::fs::metadata(&args.out).ok().map(|m| m.file_type()).filter(|t| !t.is_dir()) {
+        eprintln!("controller bench: --out {}: is a {}, not a folder", args.out.display(), runtime::files::file_kind(&ft));
+        return ExitCode::from(2);
+    }
     // its two files would replace a live run's, or be replaced by them
     if let Err(e) = runtime::files::refuse_live_run("--out", &args.out) {
         eprintln!("controller bench: {e}");
@@ -440,37 +444,13 @@ wrote {}/bench.json and bench.txt", args.out.display());
     }
 }
 
-/// Why a single-file output (`--out FILE`) is not written over what is there.
-#[derive(Debug, thiserror::Error)]
-#[error("--out {}: {why}; it is not replaced (choose another name, or remove it)", path.display())]
-struct NotReplaceable {
-    path: PathBuf,
-    why: String,
-}
-
-/// A single-file JSON output replaces only an earlier output of its own kind (`is_ours`): an
-/// existing file of anything else (a recording, a configuration, another tool's output, a
-/// link, a FIFO) is refused before any work starts, so nothing already written is lost.
-fn check_replaceable(path: &Path, what: &str, is_ours: impl Fn(&serde_json::Value) -> bool) -> Result<(), NotReplaceable> {
-    let refuse = |why: String| NotReplaceable { path: path.to_path_buf(), why };
-    // nor into a live run's folder: the run could replace it, or it a file of the run's
+/// A single-file JSON output (`replay --out`, `table --out`) replaces only an earlier output
+/// of its own kind (`runtime::files::check_replaceable`), and is not written into a live run's
+/// folder: the run could replace it, or it a file of the run's.
+fn check_replaceable(path: &Path, what: &str, is_ours: impl Fn(&serde_json::Value) -> bool) -> Result<(), runtime::files::OutputError> {
     let folder = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    if let Err(runtime::files::OutputError::InUse { role, pid, .. }) = runtime::files::refuse_live_run("--out", folder) {
-        return Err(refuse(format!("its folder is in use by a live {role} (pid {pid})")));
-    }
-    let md = match std::fs::symlink_metadata(path) {
-        Ok(md) => md,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(refuse(e.to_string())),
-    };
-    if !md.file_type().is_file() {
-        return Err(refuse(format!("is a {}", runtime::files::file_kind(&md.file_type()))));
-    }
-    let text = runtime::files::read_bounded("--out", path, runtime::files::MAX_TABLE_BYTES).map_err(|e| refuse(format!("exists and cannot be checked ({e})")))?;
-    match serde_json::from_str::<serde_json::Value>(&text) {
-        Ok(v) if is_ours(&v) => Ok(()),
-        _ => Err(refuse(format!("exists and is not an earlier {what}"))),
-    }
+    runtime::files::refuse_live_run("--out", folder)?;
+    runtime::files::check_replaceable("--out", path, what, |text| serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| is_ours(&v)))
 }
 
 fn replay(args: ReplayArgs) -> ExitCode {

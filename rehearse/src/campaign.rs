@@ -343,6 +343,14 @@ pub fn run(cases: &[CaseSpec], jobs: usize, out: &Path) -> Result<u8, CampaignEr
     let exe = std::env::current_exe().map_err(|e| CampaignError::Io { path: "rehearse".into(), source: e })?;
     // as controller campaign's --out: not a live run's folder, nor a live campaign's
     let _claim = runtime::files::OutDir::claim("--out", out, runtime::files::Role::Campaign).map_err(CampaignError::OutDir)?;
+    // controller campaign's campaign.json (the same role) is another table: not replaced
+    for name in ["campaign.json", "campaign.txt"] {
+        runtime::files::check_output_file("--out", &out.join(name)).map_err(CampaignError::OutDir)?;
+    }
+    runtime::files::check_replaceable("--out", &out.join("campaign.json"), "rehearse --campaign table", |t| {
+        serde_json::from_str::<Value>(t).is_ok_and(|v| v.get("cases").is_some_and(Value::is_array))
+    })
+    .map_err(CampaignError::OutDir)?;
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
     let mut pool = Pool { cases, exe, out, base: format!("rc{}x{nanos}", std::process::id()), running: Vec::new(), done: Vec::new(), stopped: false };
     if let Err(e) = pool.drive(jobs) {

@@ -133,3 +133,34 @@ fn a_second_campaign_into_a_live_campaigns_folder_is_refused() {
     assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(read_json(&out_dir.join("campaign.json"))["cases"].is_array());
 }
+
+/// `rehearse --campaign` and `controller campaign` both write `campaign.json`, with different
+/// contents: neither replaces the other's (each replaces its own earlier table).
+#[test]
+fn one_kind_of_campaign_does_not_replace_the_others_table() {
+    let dir = TempDir::new("rcampaign-kinds");
+    let file = dir.join("cases.toml");
+    std::fs::write(&file, "[[case]]\nname = \"a\"\nduration = 1\nexpect_settled = false\n").unwrap();
+    let rehearse_campaign = |out: &std::path::Path| {
+        let mut c = command("rehearse");
+        c.arg("--campaign").arg(&file).arg("--out").arg(out);
+        run("rehearse --campaign", c)
+    };
+    let controller_campaign = |out: &std::path::Path| {
+        let mut c = command("controller");
+        c.args(["campaign", "--runs", "2", "--duration", "1", "--quiet", "--out"]).arg(out);
+        run("controller campaign", c)
+    };
+    let (r, k) = (dir.join("rehearse"), dir.join("controller"));
+    testkit::expect_success("rehearse --campaign", &rehearse_campaign(&r));
+    let o = controller_campaign(&k);
+    assert!(matches!(o.status.code(), Some(0 | 1)), "controller campaign: {}", String::from_utf8_lossy(&o.stderr));
+    let (r_before, k_before) = (std::fs::read(r.join("campaign.json")).unwrap(), std::fs::read(k.join("campaign.json")).unwrap());
+    expect_exit("controller campaign into rehearse's", &controller_campaign(&r), 2, &["campaign.json", "is not an earlier controller campaign"]);
+    expect_exit("rehearse --campaign into controller's", &rehearse_campaign(&k), 2, &["campaign.json", "is not an earlier rehearse --campaign table"]);
+    assert_eq!(std::fs::read(r.join("campaign.json")).unwrap(), r_before);
+    assert_eq!(std::fs::read(k.join("campaign.json")).unwrap(), k_before);
+    assert!(!k.join("a").exists(), "rehearse ran a case in controller campaign's folder");
+    // each replaces its own
+    testkit::expect_success("rehearse --campaign again", &rehearse_campaign(&r));
+}

@@ -425,3 +425,15 @@ fn table_law_options_given_to_the_online_law_are_named() {
     c.args(["offline", "--duration", "0.3", "--quiet", "--table"]).arg(dir.join("t.json")).arg("--out").arg(dir.join("b"));
     expect_exit("controller offline --table", &run("controller offline --table", c), 2, &["--table needs --law offline-table"]);
 }
+
+/// `controller bench --out` is a folder: a file there is refused naming what it is, and kept.
+#[test]
+fn bench_refuses_an_out_that_is_a_file() {
+    let dir = TempDir::new("cli-benchout");
+    let file = dir.join("notes.txt");
+    std::fs::write(&file, "mine").unwrap();
+    let mut c = command("controller");
+    c.args(["bench", "--states", "1", "--skip-round-trip", "--quiet", "--out"]).arg(&file);
+    expect_exit("controller bench --out <file>", &run("controller bench", c), 2, &["--out", "is a regular file, not a folder"]);
+    assert_eq!(std::fs::read(&file).unwrap(), b"mine");
+}

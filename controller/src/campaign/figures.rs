@@ -29,6 +29,10 @@ pub fn check_outputs(out: &runtime::files::OutDir) -> Result<(), CampaignError> 
     for name in FILES.iter().filter(|f| !f.contains('/')) {
         check_output_file("--out", &out.join(name))?;
     }
+    // rehearse --campaign's campaign.json (the same role) is another table: not replaced
+    runtime::files::check_replaceable("--out", &out.join("campaign.json"), "controller campaign's campaign.json", |t| {
+        serde_json::from_str::<serde_json::Value>(t).is_ok_and(|v| v.get("inside").is_some() && v.get("runs").is_some())
+    })?;
     if std::fs::symlink_metadata(out.join("worst")).is_err() {
         return Ok(()); // made at the end
     }

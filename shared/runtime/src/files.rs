@@ -73,6 +73,8 @@ pub fn file_kind(ft: &std::fs::FileType) -> &'static str {
         "socket"
     } else if ft.is_symlink() {
         "symbolic link"
+    } else if ft.is_file() {
+        "regular file"
     } else {
         "special file"
     }
@@ -165,6 +167,8 @@ pub enum OutputError {
     HardLinked { option: &'static str, path: PathBuf, links: u64 },
     #[error("{option} {path}: is a {kind}, not a folder; nothing is written through it")]
     NotDirectory { option: &'static str, path: PathBuf, kind: &'static str },
+    #[error("{option} {path}: {why}; it is not replaced (choose another name, or remove it)")]
+    NotReplaceable { option: &'static str, path: PathBuf, why: String },
     #[error("{option} {path}: holds an earlier {role} run (its .{role}.lock): its files would be replaced or mixed with this one's; choose another {option}, or move that run away")]
     EarlierRun { option: &'static str, path: PathBuf, role: &'static str },
 }
@@ -185,6 +189,27 @@ pub fn check_output_file(option: &'static str, path: &Path) -> Result<(), Output
         Ok(meta) => of_its_own(option, path, &meta),
         Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(()),
         Err(source) => Err(OutputError::Io { option, path: path.to_path_buf(), source }),
+    }
+}
+
+/// A single output file replaces only an earlier output of its own kind (`is_ours`, given its
+/// text): an existing file of anything else (a recording, a configuration, another tool's
+/// output, a link, a FIFO) is refused before any work starts, so nothing already written is
+/// lost.
+pub fn check_replaceable(option: &'static str, path: &Path, what: &str, is_ours: impl Fn(&str) -> bool) -> Result<(), OutputError> {
+    let refuse = |why: String| OutputError::NotReplaceable { option, path: path.to_path_buf(), why };
+    let md = match std::fs::symlink_metadata(path) {
+        Ok(md) => md,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(refuse(e.to_string())),
+    };
+    if !md.file_type().is_file() {
+        return Err(refuse(format!("is a {}", file_kind(&md.file_type()))));
+    }
+    let text = read_bounded(option, path, MAX_TABLE_BYTES).map_err(|e| refuse(format!("exists and cannot be checked ({e})")))?;
+    match is_ours(&text) {
+        true => Ok(()),
+        false => Err(refuse(format!("exists and is not an earlier {what}"))),
     }
 }
 
