@@ -256,12 +256,12 @@ struct Running {
 }
 
 fn start(exe: &Path, out: &Path, prefix: &str, spec: &CaseSpec) -> Result<Running, CampaignError> {
-    let dir = out.join(&spec.name);
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| CampaignError::Io { path, source }
     };
-    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+    // not through a link to a folder elsewhere: the case's rehearse would replace a run there
+    let dir = runtime::files::output_subdir("--out", out, &spec.name).map_err(CampaignError::OutDir)?;
     let log_path = dir.join("rehearse.log");
     let log = runtime::files::create_regular(&log_path).map_err(|e| CampaignError::Io { path: log_path.clone(), source: std::io::Error::other(e.to_string()) })?;
     let err = log.try_clone().map_err(io(&log_path))?;

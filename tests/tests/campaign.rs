@@ -161,6 +161,14 @@ fn one_kind_of_campaign_does_not_replace_the_others_table() {
     assert_eq!(std::fs::read(r.join("campaign.json")).unwrap(), r_before);
     assert_eq!(std::fs::read(k.join("campaign.json")).unwrap(), k_before);
     assert!(!k.join("a").exists(), "rehearse ran a case in controller campaign's folder");
+    // a case folder that is a link to a folder elsewhere (an earlier rehearsal): refused, the
+    // rehearsal there kept
+    let linked = dir.join("linked");
+    std::fs::create_dir_all(&linked).unwrap();
+    std::os::unix::fs::symlink(r.join("a"), linked.join("a")).unwrap();
+    let kept = std::fs::read(r.join("a").join("summary.json")).unwrap();
+    expect_exit("rehearse --campaign with a linked case folder", &rehearse_campaign(&linked), 2, &["--out", "a: is a symbolic link, not a folder"]);
+    assert_eq!(std::fs::read(r.join("a").join("summary.json")).unwrap(), kept);
     // each replaces its own
     testkit::expect_success("rehearse --campaign again", &rehearse_campaign(&r));
 }

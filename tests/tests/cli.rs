@@ -330,6 +330,14 @@ fn controller_run_refuses_a_bad_out_before_building_its_table() {
     expect_exit("controller run --law offline-table --out <under a file>", &o, 2, &["--out"]);
     assert!(took < Duration::from_secs(1), "took {took:?} to refuse");
     assert_eq!(std::fs::read(&file).unwrap(), b"mine");
+    // an --out-root that is a file, likewise
+    let mut c = command("controller");
+    c.args(["run", "--law", "offline-table", "--prefix", &unique_prefix("cto"), "--plant-timeout-s", "1", "--out-root"]).arg(&file);
+    let t0 = Instant::now();
+    let o = c.output().unwrap();
+    expect_exit("controller run --law offline-table --out-root <a file>", &o, 2, &["--out-root", "not a folder"]);
+    assert!(t0.elapsed() < Duration::from_secs(1), "took {:?} to refuse", t0.elapsed());
+    assert_eq!(std::fs::read(&file).unwrap(), b"mine");
     // a good --out: the check leaves nothing; the run's own claim makes the folder
     let fresh = dir.join("fresh");
     let mut c = command("controller");

@@ -9,8 +9,10 @@
 //!   created, opened for writing or truncated: an exclusive `flock` on `<dir>/.<role>.lock`,
 //!   held for the process's life (the kernel drops it when the process dies, `kill -9`
 //!   included). A second process on the same directory, of the same role or another, is
-//!   refused, so it cannot damage the live run's records. A refused claim removes a lock file
-//!   it made, and a claim only counts once the file it locked is still the one at the path.
+//!   refused, so it cannot damage the live run's records; so is a directory holding an ended
+//!   run of another role (its lock file stays), whose files a run of this role would replace
+//!   or mix with its own. A refused claim removes a lock file it made, and a claim only counts
+//!   once the file it locked is still the one at the path.
 //! * **Record files** ([`RowFile`]) take one whole row per `write(2)`; when a write fails
 //!   (full disk: a partial write, then `ENOSPC`) the file is cut back to its last whole row and
 //!   the error names the file and the row, so a row on disk is whole or absent.
@@ -231,20 +233,19 @@ pub fn refuse_live_run(option: &'static str, dir: &Path) -> Result<(), OutputErr
 pub fn output_subdir(option: &'static str, parent: &Path, name: &str) -> Result<PathBuf, OutputError> {
     let path = parent.join(name);
     let io = |source| OutputError::Io { option, path: path.clone(), source };
+    let existing = |meta: std::fs::Metadata| match meta.is_dir() {
+        true => Ok(path.clone()),
+        false => Err(OutputError::NotDirectory { option, path: path.clone(), kind: file_kind(&meta.file_type()) }),
+    };
     match std::fs::symlink_metadata(&path) {
-        Ok(meta) if meta.is_dir() => return Ok(path),
-        Ok(meta) => return Err(OutputError::NotDirectory { option, path: path.clone(), kind: file_kind(&meta.file_type()) }),
+        Ok(meta) => return existing(meta),
         Err(e) if e.kind() == io::ErrorKind::NotFound => {}
         Err(e) => return Err(io(e)),
     }
     match std::fs::create_dir(&path) {
         Ok(()) => Ok(path),
         // made meanwhile: looked at again
-        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => match std::fs::symlink_metadata(&path) {
-            Ok(meta) if meta.is_dir() => Ok(path),
-            Ok(meta) => Err(OutputError::NotDirectory { option, path: path.clone(), kind: file_kind(&meta.file_type()) }),
-            Err(e) => Err(io(e)),
-        },
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => std::fs::symlink_metadata(&path).map_err(io).and_then(existing),
         Err(e) => Err(io(e)),
     }
 }

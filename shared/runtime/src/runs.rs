@@ -46,10 +46,15 @@ impl RunsArgs {
 
     /// Checks that `out` (`--out`) could be claimed now and gives it up at once, leaving it as
     /// it was: for a process with slow work before its claim, so that a bad `--out` is refused
-    /// within a second. A new folder under `--out-root` is made by the claim alone.
+    /// within a second. A new folder under `--out-root` is made by the claim alone: there the
+    /// root itself is checked (a folder, or absent).
     pub fn check_claimable(&self, out: &Path, role: Role) -> Result<(), OutputError> {
-        if self.out_root.is_none() {
-            OutDir::claim_unannounced("--out", out, role)?.abandon();
+        match &self.out_root {
+            None => OutDir::claim_unannounced("--out", out, role)?.abandon(),
+            Some(root) => match std::fs::metadata(root) {
+                Ok(m) if !m.is_dir() => return Err(OutputError::NotDirectory { option: "--out-root", path: root.clone(), kind: crate::files::file_kind(&m.file_type()) }),
+                _ => {}
+            },
         }
         Ok(())
     }
