@@ -547,6 +547,7 @@ fn measure_allocations(
     spec: ModelSpec,
     states: &[(f64, State)],
     observations: &[(f64, controller::assurance::Observation)],
+    table: Option<&controller::table::EllipsoidTable>,
     prefix: &str,
 ) -> Result<Allocations, BenchError> {
     let mut a = Allocations::default();
@@ -579,8 +580,8 @@ fn measure_allocations(
         }
     }
     runtime::signals::unless_stopped()?;
-    if let Ok(table) = controller::table::EllipsoidTable::build_for_config(config, &spec) {
-        let mut law = controller::table::TableController::new(config, spec, table, true)?;
+    if let Some(table) = table {
+        let mut law = controller::table::TableController::new(config, spec, table.clone(), true)?;
         a.offline_law = allocs_per_call(10, 1000, || {
             let (t, z) = next_state();
             std::hint::black_box(ControlLaw::update(&mut law, t, &z));
@@ -717,7 +718,10 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     let ipm_kernels_ns = if with_ipm { ipm_kernel_figures() } else { Vec::new() };
     say(format_args!("offline-table step on the same states"))?;
     let spec = paper;
-    let offline_step_us = controller::table::EllipsoidTable::build_for_config(config, &spec).ok().and_then(|table| {
+    // built once, for this figure and the allocations; a stop ends the build at its next level
+    let table = controller::table::EllipsoidTable::build_for_config_reporting(config, &spec, &mut |_, _| runtime::signals::unless_stopped()).ok();
+    runtime::signals::unless_stopped()?;
+    let offline_step_us = table.clone().and_then(|table| {
         let mut law = controller::table::TableController::new(config, spec, table, true).ok()?;
         let mut rec = LatencyRecorder::new(0);
         for _ in 0..5 {
@@ -750,7 +754,7 @@ pub fn run_bench(config: &Config, opts: &BenchOptions) -> Result<BenchReport, Be
     let assurance_step_us = rec.stats();
     let prefix = format!("bench{}x{}", std::process::id(), mono_now_ns() % 1_000_000_000);
     say(format_args!("allocations per step"))?;
-    let allocations = measure_allocations(config, paper, &states, &observations, &format!("{prefix}a"))?;
+    let allocations = measure_allocations(config, paper, &states, &observations, table.as_ref(), &format!("{prefix}a"))?;
     let mut round_trips = Vec::new();
     let mut recorder_p99_ratio = Vec::new();
     if !opts.skip_round_trip {
