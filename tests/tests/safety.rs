@@ -123,6 +123,8 @@ fn a_robot_over_the_speed_bound_is_braked_not_driven_further() {
 fn a_refused_second_plant_or_controller_leaves_every_byte_of_the_live_run() {
     let dir = TempDir::new("dup");
     let prefix = unique_prefix("dup");
+    // before the processes: a failure here kills them, and their files go with this
+    let _domain = runtime::ipc::LeftoversOnPanic::new(&prefix);
     let (pout, cout) = (dir.join("plant"), dir.join("controller"));
     let ctl = Proc::spawn("controller", controller_cmd(&prefix, &cout, &[]));
     let plant = Proc::spawn("plant", plant_cmd(&prefix, &pout, &["--mode", "realtime", "--time-scale", "2", "--duration", "60", "--controller-timeout-s", "120"]));
@@ -198,6 +200,7 @@ fn rehearse_refuses_a_prefix_a_foreign_plant_or_controller_uses_before_starting_
     let dir = TempDir::new("rhfor");
     let (plant_prefix, ctl_prefix) = (unique_prefix("rhfp"), unique_prefix("rhfc"));
     let (pout, cout) = (dir.join("foreign-plant"), dir.join("foreign-controller"));
+    let _domains = (runtime::ipc::LeftoversOnPanic::new(&plant_prefix), runtime::ipc::LeftoversOnPanic::new(&ctl_prefix));
     let plant = Proc::spawn("foreign plant", plant_cmd(&plant_prefix, &pout, &["--controller-timeout-s", "120"]));
     let ctl = Proc::spawn("foreign controller", controller_cmd(&ctl_prefix, &cout, &["--plant-timeout-s", "120"]));
     for (prefix, plant_side) in [(&plant_prefix, true), (&ctl_prefix, false)] {

@@ -320,6 +320,26 @@ impl Drop for ScratchDomain {
     }
 }
 
+/// A one-off prefix of processes that remove their own leftovers as they exit (tests): when
+/// the holder panics, the processes its guards then kill cannot, so this removes theirs.
+/// Declare it before the processes, so it drops after them.
+#[derive(Debug)]
+pub struct LeftoversOnPanic(pub IpcConfig);
+
+impl LeftoversOnPanic {
+    pub fn new(prefix: &str) -> LeftoversOnPanic {
+        LeftoversOnPanic(IpcConfig::new(prefix).unwrap_or_else(|e| panic!("scratch prefix {prefix:?}: {e}")))
+    }
+}
+
+impl Drop for LeftoversOnPanic {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let _ = self.0.remove_leftovers();
+        }
+    }
+}
+
 /// Sets iceoryx2's log level to Warn, or to `IOX2_LOG_LEVEL` when that variable is set
 /// (trace, debug, info, warn, error, fatal). Runs once per process; endpoints call it.
 pub fn init_iceoryx2_logging() {
