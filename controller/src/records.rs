@@ -376,6 +376,16 @@ mod tests {
     use super::*;
     use std::time::Duration;
 
+    #[test]
+    fn status_counts_have_a_key_per_record_status() {
+        let v = serde_json::to_value(StatusCounts::default()).unwrap();
+        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut names = shared::records::SOLVE_STATUSES.to_vec();
+        keys.sort();
+        names.sort();
+        assert_eq!(keys, names);
+    }
+
     fn record(t: f64, err: f64) -> StepRecord {
         let mut e = nalgebra::Vector5::zeros();
         e[0] = err;

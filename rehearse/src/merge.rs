@@ -121,7 +121,7 @@ pub fn tracking_from_csv(text: &str, base: &Map<String, Value>) -> Map<String, V
     let num = |r: &[&str], n: &str| ix(n).and_then(|i| r[i].parse::<f64>().ok());
     let text_of = |r: &[&str], n: &str| ix(n).map_or("", |i| r[i]).to_string();
     let err = |r: &[&str]| num(r, "e1").unwrap_or(f64::NAN).hypot(num(r, "e2").unwrap_or(f64::NAN));
-    let mut counts: Map<String, Value> = ["solved", "infeasible", "budget_exceeded", "solver_failure", "verification_failed", "not_solved"].iter().map(|k| (k.to_string(), json!(0))).collect();
+    let mut counts: Map<String, Value> = shared::records::SOLVE_STATUSES.iter().map(|k| (k.to_string(), json!(0))).collect();
     let (mut fallback, mut none, mut clamped, mut max_u) = (0u64, 0u64, 0u64, 0.0f64);
     for r in &rows {
         if let Some(Value::Number(n)) = counts.get_mut(&text_of(r, "status")) {
@@ -146,7 +146,7 @@ pub fn tracking_from_csv(text: &str, base: &Map<String, Value>) -> Map<String, V
     let t_end = rows.last().and_then(|r| num(r, "t")).unwrap_or(0.0);
     let last5 = rows.iter().filter(|r| num(r, "t").is_some_and(|t| t >= t_end - 5.0 + 1e-9)).map(|r| err(r)).fold(0.0, f64::max);
     // the solve and gain statistics are over the steps that ran the law
-    let col = |n: &str, scale: f64| rows.iter().filter(|r| text_of(r, "status") != "not_solved").filter_map(|r| num(r, n)).map(|v| v * scale).collect::<Vec<f64>>();
+    let col = |n: &str, scale: f64| rows.iter().filter(|r| text_of(r, "status") != shared::records::NOT_SOLVED).filter_map(|r| num(r, n)).map(|v| v * scale).collect::<Vec<f64>>();
     if let Some(first) = rows.first() {
         out.insert("gamma0".into(), json!(num(first, "gamma")));
         out.insert("status0".into(), json!(text_of(first, "status")));

@@ -21,6 +21,13 @@ pub const TRAJECTORY_CSV_HEADER: &str =
     "t,x,y,phi,v,omega,x_d,y_d,phi_d,v_d,omega_d,e1,e2,e3,e4,e5,u_e1,u_e2,u1,u2,gamma,status,solve_us,gain,clamped,iterations,gain_age,\
 decrease_margin,relative_margin,ellipsoid,beta_hat,beta_sigma,alpha_hat,alpha_sigma,outside_design,state_recv_mono_ns";
 
+/// The values of `trajectory.csv`'s `status` column and the keys of `status_counts` in every
+/// summary, in the order of the solver's `SolveStatus`; the last is a step the law did not run
+/// (the controller latched in its safe state).
+pub const SOLVE_STATUSES: [&str; 6] = ["solved", "infeasible", "budget_exceeded", "solver_failure", "verification_failed", NOT_SOLVED];
+/// [`SOLVE_STATUSES`]' step without a solve: left out of the solve-time statistics.
+pub const NOT_SOLVED: &str = "not_solved";
+
 /// Columns of `plant.csv` (one row per period the plant integrated, plus the final sample);
 /// their meaning is documented at `plant::log`.
 pub const PLANT_CSV_HEADER: &str =

@@ -59,15 +59,20 @@ pub enum SolveStatus {
 }
 
 impl SolveStatus {
+    /// Every status, in declaration order.
+    pub const ALL: [SolveStatus; 6] = [
+        SolveStatus::Solved,
+        SolveStatus::Infeasible,
+        SolveStatus::BudgetExceeded,
+        SolveStatus::SolverFailure,
+        SolveStatus::VerificationFailed,
+        SolveStatus::NotSolved,
+    ];
+
+    /// Its value in the records (`shared::records::SOLVE_STATUSES`, one list for the
+    /// controller's rows and the launcher's merge).
     pub fn name(&self) -> &'static str {
-        match self {
-            SolveStatus::Solved => "solved",
-            SolveStatus::Infeasible => "infeasible",
-            SolveStatus::BudgetExceeded => "budget_exceeded",
-            SolveStatus::SolverFailure => "solver_failure",
-            SolveStatus::VerificationFailed => "verification_failed",
-            SolveStatus::NotSolved => "not_solved",
-        }
+        shared::records::SOLVE_STATUSES[*self as usize]
     }
 }
 
@@ -124,6 +129,13 @@ pub fn solve_and_verify(
 mod tests {
     use super::*;
     use crate::problem::{ProblemData, Vertex};
+
+    #[test]
+    fn every_status_has_its_own_record_name() {
+        let names: Vec<&str> = SolveStatus::ALL.iter().map(SolveStatus::name).collect();
+        assert_eq!(names, shared::records::SOLVE_STATUSES);
+        assert_eq!(SolveStatus::NotSolved.name(), shared::records::NOT_SOLVED);
+    }
     use nalgebra::{Matrix2, Matrix5, Matrix5x2, Vector5};
 
     /// A solver that claims a fixed point, to exercise the classification.
