@@ -204,7 +204,7 @@ fn check_range(option: &'static str, v: f64, lo_excl: f64, hi_incl: f64) -> Resu
 
 fn resolve(cli: &Cli) -> Result<Config, Fail> {
     for (option, v) in [("--mass-scale", cli.mass_scale), ("--inertia-scale", cli.inertia_scale)] {
-        shared::config::check_plant_scale(option, v).map_err(|e| Fail::BadInput(format!("{}: {}", e.field, e.message)))?;
+        shared::config::check_plant_scale(option, v).map_err(|e| Fail::BadInput(e.to_string()))?;
     }
     runtime::cli::check_time_scale("--time-scale", cli.time_scale).map_err(|e| Fail::BadInput(e.to_string()))?;
     check_range("--controller-timeout-s", cli.controller_timeout_s, 0.0, 86_400.0)?;
@@ -229,7 +229,7 @@ fn resolve(cli: &Cli) -> Result<Config, Fail> {
     cli.rt.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
     cli.rt.merged_with(&config.rt.plant).validate().map_err(|e| Fail::BadInput(format!("{e} (with [rt.plant] of the configuration)")))?;
     cli.faults.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
-    cli.runs.validate().map_err(|e| Fail::BadInput(format!("{}: {}", e.field, e.message)))?;
+    cli.runs.validate().map_err(|e| Fail::BadInput(e.to_string()))?;
     if let Some(w) = cli.lockstep_watchdog_s {
         check_range("--lockstep-watchdog-s", w, 0.0, 86_400.0)?;
     }

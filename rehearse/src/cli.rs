@@ -207,7 +207,7 @@ pub(crate) fn not_utf8(option: &str, path: &std::path::Path) -> Option<String> {
 pub(crate) fn resolve(cli: &Cli) -> Result<Config, Fail> {
     runtime::cli::check_time_scale("--time-scale", cli.time_scale).map_err(|e| bad(e.to_string()))?;
     for (option, v) in [("--mass-scale", cli.mass_scale), ("--inertia-scale", cli.inertia_scale)] {
-        shared::config::check_plant_scale(option, v).map_err(|e| bad(format!("{}: {}", e.field, e.message)))?;
+        shared::config::check_plant_scale(option, v).map_err(|e| bad(e.to_string()))?;
     }
     range("--peer-timeout-s", cli.peer_timeout_s, 0.0, 86_400.0)?;
     if let Some(ms) = cli.solve_budget_ms {

@@ -17,8 +17,13 @@ impl ConfigError {
 }
 
 impl fmt::Display for ConfigError {
+    /// A command-line option is named as given (`--mass-scale: ...`), a configuration key as
+    /// one (`invalid configuration: robot.mass_kg: ...`).
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid configuration: {}: {}", self.field, self.message)
+        match self.field.starts_with("--") {
+            true => write!(f, "{}: {}", self.field, self.message),
+            false => write!(f, "invalid configuration: {}: {}", self.field, self.message),
+        }
     }
 }
 
