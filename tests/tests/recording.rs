@@ -703,7 +703,10 @@ fn recorder_refuses_bad_input_and_names_an_unwritable_file() {
 /// on are safe-state commands, which the replay counts and does not feed, and every answer
 /// before them replays bit for bit (lockstep). Latched, the loop runs at tens of us a step
 /// and the recorder does not keep every sample (it may miss some when a loop outpaces it):
-/// the counts are checked against what the file holds.
+/// the counts are checked against what the file holds. Before the latch the law solves with
+/// clarabel (about 90 ms a step, as in the first test here: the recorder would have to be held
+/// off for 0.4 s to miss a state); should it miss one all the same, the law's history differs
+/// from there on, so the answers are compared bit for bit up to the first state missing.
 #[test]
 fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answers() {
     let dir = TempDir::new("recsafe");
@@ -711,7 +714,7 @@ fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answ
     let file = dir.join("safe.mcap");
     let recorder = start_recorder(&dir, &prefix, &["--out", file.to_str().unwrap()]);
     let mut c = command("controller");
-    c.args(["run", "--solver", "ipm", "--on-outside-design", "safe-state", "--prefix", &prefix, "--plant-timeout-s", "30", "--out"]).arg(dir.join("controller"));
+    c.args(["run", "--solver", "clarabel", "--on-outside-design", "safe-state", "--prefix", &prefix, "--plant-timeout-s", "30", "--out"]).arg(dir.join("controller"));
     let controller = Proc::spawn("controller run", c);
     let mut p = command("plant");
     p.args(["--mass-scale", "2", "--prefix", &prefix, "--out"]).arg(dir.join("plant"));
@@ -722,11 +725,30 @@ fn a_recorded_safe_state_latch_replays_the_law_up_to_it_and_counts_the_safe_answ
     assert!(matches!(stopped.status.code(), Some(0 | 143)), "recorder: {stopped:?}");
     let safe = read_json(&dir.join("controller/summary.json"))["safe_state_commands"].as_u64().unwrap();
     assert!(safe > 0 && safe < 200, "outside_design raised part way: {safe} safe-state commands");
-    let (o, r) = replay(&file, &["--solver", "ipm"], &dir.join("r.json"));
-    expect_success("replay of a safe-state latch", &o);
-    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {r}"));
+    let (o, r) = replay(&file, &["--solver", "clarabel"], &dir.join("r.json"));
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {r}\n{}", String::from_utf8_lossy(&o.stderr)));
     assert!((1..=safe).contains(&n("safe_state_answers")), "{r}");
     assert!((1..=200 - safe).contains(&n("compared")), "{r}");
     assert_eq!(n("compared") + n("safe_state_answers") + n("open_loop_answers") + n("unanswered_states"), n("states") - n("final_states"), "every recorded state accounted for: {r}");
-    assert_eq!((n("differing"), n("verdict_mismatches")), (0, 0), "{r}");
+    // the first state the recorder did not keep before the latch (the first safe command), if any
+    let rec = read_back(&file);
+    let seqs: Vec<u64> = messages(&rec, &format!("{prefix}/labmate/state")).iter().map(|m| m["fields"]["seq"].as_u64().unwrap()).collect();
+    let latch = messages(&rec, &format!("{prefix}/labmate/torque"))
+        .iter()
+        .find(|m| m["fields"]["flags"].as_u64().unwrap() & u64::from(shared::contract::torque_flags::SAFE_COMMAND) != 0)
+        .map(|m| m["fields"]["answers_seq"].as_u64().unwrap())
+        .expect("a safe-state command recorded");
+    let missing = seqs.iter().enumerate().find(|(k, s)| **s != *k as u64).map(|(k, _)| k as u64).filter(|&g| g < latch);
+    match missing {
+        None => {
+            expect_success("replay of a safe-state latch", &o);
+            assert_eq!((n("differing"), n("verdict_mismatches")), (0, 0), "every state before the latch recorded: {r}");
+        }
+        Some(gap) => {
+            eprintln!("the recorder missed state {gap}, before the latch at {latch}: compared up to it");
+            if let Some(first) = r["first_difference"]["seq"].as_u64() {
+                assert!(first >= gap, "a difference at seq {first}, before the first state missing ({gap}): {r}");
+            }
+        }
+    }
 }
