@@ -600,7 +600,9 @@ fn an_echo_to_a_full_disk_exits_1_after_the_recording_and_a_reader_that_left_is_
             (to, code, child, file)
         })
         .collect();
-    expect_success("rehearse", &run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--duration", "1"])));
+    // in real time (100 ms periods): a recorder held off by a loaded machine for a few ms
+    // loses nothing (in lockstep with the IPM's 1 ms steps, four steps overflow its buffer)
+    expect_success("rehearse", &run("rehearse", rehearse_cmd(&dir.join("run"), &prefix, &["--mode", "realtime", "--duration", "1"])));
     for (to, code, mut child, file) in taps {
         let start = Instant::now();
         while child.try_wait().expect("try_wait").is_none() {
