@@ -539,7 +539,7 @@ fn build_table(args: TableArgs) -> ExitCode {
         Ok(t) => t,
         Err(e) => {
             eprintln!("controller table: {e}");
-            return ExitCode::from(LawError::Table(e).exit_code());
+            return ExitCode::from(e.exit_code());
         }
     };
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {

@@ -42,7 +42,7 @@ impl LawError {
     /// 2 (bad input), or the stop signal's code when a signal ended the table's build.
     pub fn exit_code(&self) -> u8 {
         match self {
-            LawError::Table(crate::table::TableError::Stopped { .. }) => runtime::signals::exit_code(),
+            LawError::Table(e) => e.exit_code(),
             _ => 2,
         }
     }
@@ -260,9 +260,8 @@ pub fn run_offline(config: &Config, run: &OfflineRun) -> Result<Vec<TrackingSumm
             return Err(OfflineError::Stopped { finished: summaries.len() });
         }
         let name = case_name(case);
-        let dir = run.out.join(&name);
         // a case folder is an output folder too: not a link, not a live run's
-        runtime::files::output_subdir("--out", &run.out, &name)?;
+        let dir = runtime::files::output_subdir("--out", &run.out, &name)?;
         let _case_claim = runtime::files::OutDir::claim("--out", &dir, runtime::files::Role::Offline).map_err(OfflineError::OutDir)?;
         let csv_path = dir.join("trajectory.csv");
         let file = runtime::files::create_regular(&csv_path)?;

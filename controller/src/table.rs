@@ -141,6 +141,17 @@ impl fmt::Display for TableError {
 
 impl std::error::Error for TableError {}
 
+impl TableError {
+    /// 2 (bad input: the configuration or the file), or the stop signal's code when a signal
+    /// ended the build.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            TableError::Stopped { .. } => runtime::signals::exit_code(),
+            _ => 2,
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // Build inputs
 // ---------------------------------------------------------------------------------------
